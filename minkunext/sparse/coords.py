@@ -1,0 +1,124 @@
+"""Coordinate sets and the per-forward-pass coordinate manager.
+
+A :class:`CoordinateSet` is a fixed set of cells ``(batch, x, y, z)`` at one tensor stride, with its
+int64 keys sorted once so that neighbour look-ups are a ``searchsorted``. A
+:class:`CoordinateManager` owns every set derived from one input (downsampled, upsampled) and the
+kernel maps between them, so that layers of one forward pass build each of them once, as
+MinkowskiEngine's coordinate manager does.
+"""
+from __future__ import annotations
+
+from typing import Dict, Hashable, Tuple
+
+import torch
+
+# Cells of any derived set stay within this many finest cells of the input's bounding box
+# (a stride-s output cell lies at most s - 1 below its children; kernel offsets reach r * d * ts).
+_PAD = 1 << 14
+_MAX_KEY = (1 << 62)
+
+
+class CoordinateSet:
+    """A set of unique cells at one tensor stride (rows in a fixed order)."""
+
+    def __init__(self, manager: "CoordinateManager", coords: torch.Tensor, stride: int):
+        self.manager = manager
+        self.coords = coords
+        self.stride = int(stride)
+        self.keys = manager.keys(coords)
+        self.sorted_keys, self.order = torch.sort(self.keys)
+        self.id = manager._next_id()
+
+    def __len__(self) -> int:
+        return int(self.coords.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.coords.device
+
+    def lookup(self, query: torch.Tensor) -> torch.Tensor:
+        """Row of each query cell [M, 4] in this set, or -1 where absent."""
+        keys, valid = self.manager.keys_checked(query)
+        n = self.sorted_keys.numel()
+        if n == 0:
+            return torch.full_like(keys, -1)
+        pos = torch.searchsorted(self.sorted_keys, keys).clamp_(max=n - 1)
+        found = valid & (self.sorted_keys[pos] == keys)
+        return torch.where(found, self.order[pos], torch.full_like(pos, -1))
+
+    def batch_index(self) -> torch.Tensor:
+        return self.coords[:, 0]
+
+
+class CoordinateManager:
+    """Owns the coordinate sets and kernel maps of one forward pass."""
+
+    def __init__(self, coords: torch.Tensor, batch_size: int):
+        self.batch_size = int(batch_size)
+        if coords.shape[0]:
+            lo = coords[:, 1:].min(0).values - _PAD
+            hi = coords[:, 1:].max(0).values + _PAD
+        else:
+            lo = torch.full((3,), -_PAD, dtype=torch.long, device=coords.device)
+            hi = torch.full((3,), _PAD, dtype=torch.long, device=coords.device)
+        self.lo = lo.to(torch.long)
+        self.span = (hi - lo + 1).to(torch.long)
+        sx, sy, sz = (int(v) for v in self.span.tolist())
+        if max(self.batch_size, 1) * sx * sy * sz >= _MAX_KEY:
+            raise ValueError(
+                "coords: spatial range too large to index (span "
+                f"{sx - 2 * _PAD - 1} x {sy - 2 * _PAD - 1} x {sz - 2 * _PAD - 1} cells, "
+                f"{self.batch_size} batch items); use a larger cell size")
+        self._ids = 0
+        self.cache: Dict[Hashable, object] = {}
+
+    def _next_id(self) -> int:
+        self._ids += 1
+        return self._ids
+
+    def keys_checked(self, coords: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """int64 key of every cell and whether the cell lies inside the indexed box."""
+        rel = coords[:, 1:] - self.lo
+        valid = ((rel >= 0) & (rel < self.span)).all(1) & (coords[:, 0] >= 0) & (
+            coords[:, 0] < max(self.batch_size, 1))
+        rel = torch.where(valid[:, None], rel, torch.zeros_like(rel))
+        b = torch.where(valid, coords[:, 0], torch.zeros_like(coords[:, 0]))
+        key = ((b * self.span[0] + rel[:, 0]) * self.span[1] + rel[:, 1]) * self.span[2] + rel[:, 2]
+        return key, valid
+
+    def keys(self, coords: torch.Tensor) -> torch.Tensor:
+        key, valid = self.keys_checked(coords)
+        if not bool(valid.all()):
+            raise ValueError("coords: cells outside the range this coordinate manager indexes")
+        return key
+
+    def new_set(self, coords: torch.Tensor, stride: int) -> CoordinateSet:
+        return CoordinateSet(self, coords, stride)
+
+    def cached(self, key: Hashable, build):
+        """Return ``cache[key]``, building it once with ``build()``."""
+        value = self.cache.get(key)
+        if value is None:
+            value = build()
+            self.cache[key] = value
+        return value
+
+    def downsample(self, cset: CoordinateSet, factor: int) -> CoordinateSet:
+        """Cells ``floor(c / (factor * ts)) * factor * ts`` of ``cset`` (sorted by key)."""
+        out_stride = cset.stride * factor
+
+        def build() -> CoordinateSet:
+            c = cset.coords.clone()
+            c[:, 1:] = torch.div(c[:, 1:], out_stride, rounding_mode="floor") * out_stride
+            return self.new_set(unique_rows(self, c), out_stride)
+
+        return self.cached(("down", cset.id, factor), build)
+
+
+def unique_rows(manager: CoordinateManager, coords: torch.Tensor) -> torch.Tensor:
+    """Unique cells of ``coords``, in key order."""
+    keys = manager.keys(coords)
+    uniq, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+    first = torch.full((uniq.numel(),), coords.shape[0], dtype=torch.long, device=coords.device)
+    first.scatter_reduce_(0, inverse, torch.arange(coords.shape[0], device=coords.device), "amin")
+    return coords[first]

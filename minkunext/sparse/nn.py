@@ -1,0 +1,94 @@
+"""Feature-wise modules that keep the cells, concatenation, and per-item global pooling."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .tensor import SparseTensor
+
+
+class _FeatureWise(nn.Module):
+    """Applies ``self.fn`` to the feature matrix; the cells are unchanged."""
+
+    fn: nn.Module
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(self.fn(x.feats))
+
+
+class BatchNorm(_FeatureWise):
+    """BatchNorm over all cells of the batch (``torch.nn.BatchNorm1d`` on the features)."""
+
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
+        super().__init__()
+        self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
+        self.fn = self.bn
+
+
+class LayerNorm(_FeatureWise):
+    """LayerNorm of each cell over its channels (eps 1e-6, learnable weight and bias)."""
+
+    def __init__(self, num_features: int, eps: float = 1e-6):
+        super().__init__()
+        self.ln = nn.LayerNorm(num_features, eps=eps)
+        self.fn = self.ln
+
+    @property
+    def weight(self) -> nn.Parameter:
+        return self.ln.weight
+
+    @property
+    def bias(self) -> nn.Parameter:
+        return self.ln.bias
+
+
+class ReLU(_FeatureWise):
+    def __init__(self):
+        super().__init__()
+        self.fn = nn.ReLU()
+
+
+class GELU(_FeatureWise):
+    """Exact (erf) GELU."""
+
+    def __init__(self):
+        super().__init__()
+        self.fn = nn.GELU()
+
+
+def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:
+    """Channel concatenation ``[a, b]`` of two tensors on the same cells."""
+    if a.cset is not b.cset:
+        if a.cset.manager is not b.cset.manager or not torch.equal(a.coords, b.coords):
+            raise ValueError("cat: the two tensors are not on the same cells")
+    return a.replace(torch.cat([a.feats, b.feats], 1))
+
+
+def _batch_counts(x: SparseTensor) -> torch.Tensor:
+    return torch.bincount(x.coords[:, 0], minlength=x.batch_size)[: x.batch_size]
+
+
+def global_avg_pool(x: SparseTensor) -> torch.Tensor:
+    """Mean of the features of each batch item -> [batch_size, C] (zeros for an empty item)."""
+    b = x.coords[:, 0]
+    total = x.feats.new_zeros(x.batch_size, x.num_channels).index_add(0, b, x.feats)
+    counts = _batch_counts(x).clamp(min=1).to(x.feats.dtype)
+    return total / counts[:, None]
+
+
+def global_max_pool(x: SparseTensor) -> torch.Tensor:
+    """Max of the features of each batch item -> [batch_size, C] (zeros for an empty item)."""
+    b = x.coords[:, 0]
+    idx = b[:, None].expand_as(x.feats)
+    out = x.feats.new_zeros(x.batch_size, x.num_channels)
+    return out.scatter_reduce(0, idx, x.feats, "amax", include_self=False)
+
+
+class GlobalAvgPool(nn.Module):
+    def forward(self, x: SparseTensor) -> torch.Tensor:
+        return global_avg_pool(x)
+
+
+class GlobalMaxPool(nn.Module):
+    def forward(self, x: SparseTensor) -> torch.Tensor:
+        return global_max_pool(x)

@@ -1,0 +1,31 @@
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+def random_cells(rng, sizes, extent=6, stride=1, dtype=torch.float64, channels=3):
+    """A batch of random cells (batch sizes ``sizes``), coordinates possibly negative."""
+    from minkunext.sparse import SparseTensor
+    rows = []
+    for b, n in enumerate(sizes):
+        pool = np.stack(np.meshgrid(*[np.arange(-extent, extent)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        pick = rng.choice(len(pool), size=n, replace=False)
+        cells = pool[pick] * stride
+        rows.append(np.concatenate([np.full((n, 1), b), cells], 1))
+    coords = torch.as_tensor(np.concatenate(rows) if rows else np.zeros((0, 4)), dtype=torch.long)
+    feats = torch.as_tensor(rng.standard_normal((coords.shape[0], channels)), dtype=dtype)
+    return SparseTensor(coords, feats, stride=stride, batch_size=len(sizes))
+
+
+def pytest_collection_modifyitems(config, items):
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="CUDA not available")
+    for item in items:
+        if "cuda" in item.keywords:
+            item.add_marker(skip)

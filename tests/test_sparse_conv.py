@@ -1,0 +1,174 @@
+"""Sparse convolutions against dense torch.nn.functional references, gradcheck, layout rules."""
+import numpy as np
+import pytest
+import torch
+
+from minkunext.sparse import Conv3d, ConvTranspose3d, SparseTensor, kernel_offsets
+from minkunext.sparse.functional import sparse_conv
+
+from conftest import random_cells
+from dense_reference import dense_conv, dense_conv_transpose
+
+SIZES = [(7, 1, 30), (40, 13)]  # several clouds of different sizes, one with a single point
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5])
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("sizes", SIZES)
+@pytest.mark.parametrize("in_stride", [1, 2])
+def test_conv_matches_dense(rng, k, stride, sizes, in_stride):
+    x = random_cells(rng, sizes, stride=in_stride, channels=3)
+    conv = Conv3d(3, 5, k, stride=stride).double()
+    y = conv(x)
+    assert y.stride == in_stride * stride
+    if stride == 1:
+        assert torch.equal(y.coords, x.coords)
+    else:
+        expect = torch.div(x.coords[:, 1:], y.stride, rounding_mode="floor") * y.stride
+        expect = torch.unique(torch.cat([x.coords[:, :1], expect], 1), dim=0)
+        assert torch.equal(torch.unique(y.coords, dim=0), expect)
+    ref = dense_conv(x, conv.weight, k, stride, 1, y.coords)
+    assert (y.feats - ref).abs().max().item() <= 1e-10
+
+
+@pytest.mark.parametrize("k,dilation", [(3, 2), (3, 3), (2, 2), (5, 2)])
+def test_dilated_conv_matches_dense(rng, k, dilation):
+    x = random_cells(rng, (25, 1, 9), channels=2)
+    conv = Conv3d(2, 4, k, dilation=dilation).double()
+    y = conv(x)
+    ref = dense_conv(x, conv.weight, k, 1, dilation, y.coords)
+    assert (y.feats - ref).abs().max().item() <= 1e-10
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 5])
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("sizes", SIZES)
+def test_transposed_generated_matches_dense(rng, k, stride, sizes):
+    x = random_cells(rng, sizes, stride=2, channels=3)
+    up = ConvTranspose3d(3, 4, k, stride=stride).double()
+    y = up(x)
+    assert y.stride == 2 // stride
+    ref = dense_conv_transpose(x, up.weight, k, stride, 1, y.coords)
+    assert (y.feats - ref).abs().max().item() <= 1e-10
+    if k == 2 and stride == 2:
+        assert len(y) == 8 * len(x)  # all 2^3 children of every coarse cell
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_transposed_onto_skip_coordinates(rng, k):
+    fine = random_cells(rng, (50, 1, 20), channels=3)
+    down = Conv3d(3, 6, 2, stride=2).double()
+    coarse = down(fine)
+    up = ConvTranspose3d(6, 3, k, stride=2).double()
+    y = up(coarse, fine)
+    assert torch.equal(y.coords, fine.coords)  # exactly the skip's cells, row for row
+    ref = dense_conv_transpose(coarse, up.weight, k, 2, 1, y.coords)
+    assert (y.feats - ref).abs().max().item() <= 1e-10
+
+
+def test_transposed_dilated(rng):
+    x = random_cells(rng, (20, 3), stride=1, channels=2)
+    up = ConvTranspose3d(2, 3, 3, stride=1, dilation=2).double()
+    y = up(x, x)
+    ref = dense_conv_transpose(x, up.weight, 3, 1, 2, y.coords)
+    assert (y.feats - ref).abs().max().item() <= 1e-10
+
+
+@pytest.mark.parametrize("kind,k,stride", [("conv", 3, 1), ("conv", 2, 2), ("conv", 1, 1),
+                                           ("conv", 3, 2), ("convtr", 2, 2), ("convtr", 3, 1)])
+def test_gradcheck(rng, kind, k, stride):
+    x = random_cells(rng, (12, 1, 6), stride=2 if kind == "convtr" else 1, channels=2, extent=3)
+    layer = (Conv3d if kind == "conv" else ConvTranspose3d)(2, 3, k, stride=stride).double()
+    y = layer(x)
+    kmap = next(v for key, v in x.manager.cache.items() if key[0] == "kmap")
+    feats = x.feats.clone().requires_grad_(True)
+    weight = layer.weight.detach().clone().requires_grad_(True)
+    assert kmap.num_out == len(y)
+    assert torch.autograd.gradcheck(lambda f, w: sparse_conv(f, w, kmap), (feats, weight))
+
+
+def test_backward_matches_dense_autograd(rng):
+    x = random_cells(rng, (30, 9), channels=3)
+    conv = Conv3d(3, 4, 3).double()
+    feats = x.feats.clone().requires_grad_(True)
+    xs = x.replace(feats)
+    y = conv(xs)
+    g = torch.randn_like(y.feats)
+    (y.feats * g).sum().backward()
+    f2 = x.feats.clone().requires_grad_(True)
+    w2 = conv.weight.detach().clone().requires_grad_(True)
+    ref = dense_conv(x.replace(f2), w2, 3, 1, 1, y.coords)
+    (ref * g).sum().backward()
+    assert torch.allclose(feats.grad, f2.grad, atol=1e-10)
+    assert torch.allclose(conv.weight.grad, w2.grad, atol=1e-10)
+
+
+def test_kernel_offset_order():
+    offs = kernel_offsets(3)
+    assert offs[13].tolist() == [0, 0, 0]
+    assert offs[0].tolist() == [-1, -1, -1]
+    assert offs[1].tolist() == [0, -1, -1]  # x varies fastest
+    assert offs[3].tolist() == [-1, 0, -1]
+    assert offs[9].tolist() == [-1, -1, 0]
+    o2 = kernel_offsets(2)
+    for i in range(8):
+        assert o2[i].tolist() == [i % 2, (i // 2) % 2, i // 4]
+
+
+def test_one_hot_probe_matches_minkowski_rule():
+    # a single input cell with value 1 and a one-hot kernel at index i lands on the output cell o
+    # with in = o + offset_i (cross-correlation, no flip)
+    for i in [0, 5, 13, 26]:
+        coords = torch.tensor([[0, 0, 0, 0]] + [[0, *(o.tolist())] for o in -kernel_offsets(3)
+                                                if o.abs().sum() > 0])
+        x = SparseTensor(coords, torch.zeros(len(coords), 1, dtype=torch.float64))
+        x.feats[0] = 1.0
+        conv = Conv3d(1, 1, 3).double()
+        with torch.no_grad():
+            conv.weight.zero_()
+            conv.weight[i] = 1.0
+        y = conv(x)
+        hit = y.coords[y.feats[:, 0] != 0][:, 1:]
+        assert hit.tolist() == [(-kernel_offsets(3)[i]).tolist()]
+
+
+def test_strided_output_floor_negative():
+    coords = torch.tensor([[0, -1, -3, 2], [0, -2, 0, 1], [0, 1, 1, 1]])
+    x = SparseTensor(coords, torch.ones(3, 1))
+    y = Conv3d(1, 1, 2, stride=2)(x)
+    assert sorted(y.coords.tolist()) == [[0, -2, -4, 2], [0, -2, 0, 0], [0, 0, 0, 0]]
+
+
+def test_empty_batch_item_and_empty_tensor(rng):
+    x = random_cells(rng, (5, 0, 4), channels=2)
+    y = Conv3d(2, 3, 3, stride=2).double()(x)
+    assert (y.coords[:, 0] != 1).all() and y.batch_size == 3
+    empty = SparseTensor(torch.zeros(0, 4, dtype=torch.long), torch.zeros(0, 2), batch_size=2)
+    out = Conv3d(2, 3, 3)(empty)
+    assert out.feats.shape == (0, 3)
+    out2 = ConvTranspose3d(2, 3, 2, stride=2)(Conv3d(2, 2, 2, stride=2)(empty))
+    assert out2.feats.shape == (0, 3)
+
+
+def test_kernel_maps_are_shared(rng):
+    x = random_cells(rng, (30, 10), channels=2, dtype=torch.float32)
+    a, b = Conv3d(2, 4, 3), Conv3d(4, 4, 3)
+    b(a(x))
+    kmaps = [k for k in x.manager.cache if k[0] == "kmap"]
+    assert len(kmaps) == 1
+    d1, d2 = Conv3d(2, 2, 2, stride=2), Conv3d(2, 2, 2, stride=2)
+    assert d1(x).cset is d2(x).cset
+
+
+@pytest.mark.cuda
+def test_cuda_matches_cpu(rng):
+    x = random_cells(rng, (60, 1, 30), channels=3)
+    conv = Conv3d(3, 5, 3, stride=2).double()
+    up = ConvTranspose3d(5, 2, 2, stride=2).double()
+    y = up(conv(x), x)
+    xg = SparseTensor(x.coords.cuda(), x.feats.cuda().requires_grad_(True), batch_size=3)
+    conv_g, up_g = conv.cuda(), up.cuda()
+    yg = up_g(conv_g(xg), xg)
+    assert torch.allclose(yg.feats.cpu(), y.feats, atol=1e-10)
+    yg.feats.sum().backward()
+    assert torch.isfinite(xg.feats.grad).all()
