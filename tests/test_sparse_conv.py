@@ -172,3 +172,23 @@ def test_cuda_matches_cpu(rng):
     assert torch.allclose(yg.feats.cpu(), y.feats, atol=1e-10)
     yg.feats.sum().backward()
     assert torch.isfinite(xg.feats.grad).all()
+
+
+@pytest.mark.parametrize("k,transposed", [(3, False), (5, False), (2, False), (2, True), (3, True)])
+def test_kernel_map_paths_agree(rng, k, transposed):
+    from minkunext.sparse.kernel_map import (_pairs_checked, _pairs_columns, _pairs_linear,
+                                             kernel_offsets)
+    x = random_cells(rng, (80, 1, 30), stride=2, channels=1)
+    out_set = x.cset
+    unit = 2
+    offs = kernel_offsets(k) * unit * (-1 if transposed else 1)
+    results = []
+    for fn in (_pairs_checked, _pairs_linear):
+        results.append(fn(x.cset, out_set, offs))
+    results.append(_pairs_columns(x.cset, out_set, offs, k, unit))
+    canon = []
+    for kidx, i, o in results:
+        order = torch.argsort((kidx * 10**6 + o) * 10**6 + i)
+        canon.append(torch.stack([kidx[order], i[order], o[order]]))
+    assert canon[0].shape[1] > len(x)
+    assert torch.equal(canon[0], canon[1]) and torch.equal(canon[0], canon[2])

@@ -8,7 +8,7 @@ MinkowskiEngine's coordinate manager does.
 """
 from __future__ import annotations
 
-from typing import Dict, Hashable, Tuple
+from typing import Dict, Hashable, Optional, Tuple
 
 import torch
 
@@ -39,11 +39,17 @@ class CoordinateSet:
     def lookup(self, query: torch.Tensor) -> torch.Tensor:
         """Row of each query cell [M, 4] in this set, or -1 where absent."""
         keys, valid = self.manager.keys_checked(query)
+        return self.lookup_keys(keys, valid)
+
+    def lookup_keys(self, keys: torch.Tensor, valid: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Row of each key in this set, or -1 where absent (or not ``valid``)."""
         n = self.sorted_keys.numel()
         if n == 0:
             return torch.full_like(keys, -1)
         pos = torch.searchsorted(self.sorted_keys, keys).clamp_(max=n - 1)
-        found = valid & (self.sorted_keys[pos] == keys)
+        found = self.sorted_keys[pos] == keys
+        if valid is not None:
+            found &= valid
         return torch.where(found, self.order[pos], torch.full_like(pos, -1))
 
     def batch_index(self) -> torch.Tensor:
@@ -69,6 +75,7 @@ class CoordinateManager:
                 "coords: spatial range too large to index (span "
                 f"{sx - 2 * _PAD - 1} x {sy - 2 * _PAD - 1} x {sz - 2 * _PAD - 1} cells, "
                 f"{self.batch_size} batch items); use a larger cell size")
+        self.pad = _PAD
         self._ids = 0
         self.cache: Dict[Hashable, object] = {}
 
@@ -85,6 +92,11 @@ class CoordinateManager:
         b = torch.where(valid, coords[:, 0], torch.zeros_like(coords[:, 0]))
         key = ((b * self.span[0] + rel[:, 0]) * self.span[1] + rel[:, 1]) * self.span[2] + rel[:, 2]
         return key, valid
+
+    def key_delta(self, offsets: torch.Tensor) -> torch.Tensor:
+        """Key step of spatial offsets [K, 3]: key(c + o) = key(c) + key_delta(o) inside the box."""
+        sy, sz = self.span[1], self.span[2]
+        return (offsets[:, 0] * sy + offsets[:, 1]) * sz + offsets[:, 2]
 
     def keys(self, coords: torch.Tensor) -> torch.Tensor:
         key, valid = self.keys_checked(coords)

@@ -12,9 +12,24 @@ import torch
 from .kernel_map import KernelMap
 
 
+# Transient gather / product buffers hold at most this many elements (rows are processed in chunks).
+_CHUNK_ELEMENTS = 1 << 20
+
+
+def _chunks(kmap: KernelMap, width: int):
+    """(kernel index, in rows, out rows, identity) with at most _CHUNK_ELEMENTS // width rows."""
+    rows = max(256, _CHUNK_ELEMENTS // max(width, 1))
+    for i, in_idx, out_idx, ident in kmap.groups():
+        if ident:
+            yield i, in_idx, out_idx, True
+            continue
+        for s in range(0, in_idx.numel(), rows):
+            yield i, in_idx[s:s + rows], out_idx[s:s + rows], False
+
+
 def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
     out = feats.new_zeros(kmap.num_out, weight.shape[2])
-    for i, in_idx, out_idx, ident in kmap.groups():
+    for i, in_idx, out_idx, ident in _chunks(kmap, max(weight.shape[1], weight.shape[2])):
         if ident:
             out.addmm_(feats, weight[i])
         else:
@@ -39,14 +54,14 @@ class SparseConvFunction(torch.autograd.Function):
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_x: Optional[torch.Tensor] = torch.zeros_like(feats) if need_x else None
         grad_w: Optional[torch.Tensor] = torch.zeros_like(weight) if need_w else None
-        for i, in_idx, out_idx, ident in kmap.groups():
+        for i, in_idx, out_idx, ident in _chunks(kmap, max(weight.shape[1], weight.shape[2])):
             if ident:
                 g, x = grad_out, feats
             else:
                 g = grad_out.index_select(0, out_idx)
                 x = feats.index_select(0, in_idx) if need_w else None
             if need_w:
-                torch.mm(x.t(), g, out=grad_w[i])
+                grad_w[i].addmm_(x.t(), g)
             if need_x:
                 if ident:
                     grad_x.addmm_(g, weight[i].t())

@@ -60,34 +60,99 @@ def build_kernel_map(in_set: CoordinateSet, out_set: CoordinateSet, kernel_size:
                      dilation: int, transposed: bool) -> KernelMap:
     """Kernel map between two coordinate sets (see the module docstring for the rules)."""
     device = out_set.coords.device
-    kv = int(kernel_size) ** 3
+    k = int(kernel_size)
+    kv = k ** 3
     n_out = len(out_set)
     unit = out_set.stride if transposed else in_set.stride
-    offs = kernel_offsets(kernel_size, device) * (dilation * unit)
+    offs = kernel_offsets(k, device) * (dilation * unit)
     if transposed:
         offs = -offs  # out[f] gets in[f - offset]
     if n_out == 0 or len(in_set) == 0:
         empty = torch.zeros(0, dtype=torch.long, device=device)
         return KernelMap(empty, empty, [0] * kv, [False] * kv, len(in_set), n_out)
-    out_rows = torch.arange(n_out, device=device)
-    in_parts, out_parts, count_parts = [], [], []
+    manager = in_set.manager
+    reach = int(offs.abs().max()) + max(in_set.stride, out_set.stride)
+    if reach >= manager.pad:
+        kidx, in_idx, out_idx = _pairs_checked(in_set, out_set, offs)
+    elif dilation == 1 and k > 1:
+        kidx, in_idx, out_idx = _pairs_columns(in_set, out_set, offs, k, unit)
+    else:
+        kidx, in_idx, out_idx = _pairs_linear(in_set, out_set, offs)
+    order = torch.argsort(kidx * n_out + out_idx)
+    in_idx, out_idx = in_idx[order], out_idx[order]
+    counts = torch.bincount(kidx, minlength=kv).tolist()
+    identity = [False] * kv
+    if in_set is out_set:
+        for i in (offs == 0).all(1).nonzero().flatten().tolist():
+            identity[i] = counts[i] == n_out  # a cell always finds itself
+    return KernelMap(in_idx, out_idx, counts, identity, len(in_set), n_out)
+
+
+def _match(kind: torch.Tensor, found: torch.Tensor):
+    """(kernel index, in row, out row) of the found entries of a [K, n_out] look-up."""
+    mask = found >= 0
+    nz = mask.nonzero()
+    return kind[nz[:, 0]], found[mask], nz[:, 1]
+
+
+def _pairs_checked(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Tensor):
+    """Look-up of every shifted cell with a bounds check (any offset size)."""
+    n_out = len(out_set)
+    parts = []
     step = max(1, _QUERY_ROWS // n_out)  # bound the transient query buffer
-    for s in range(0, kv, step):
+    for s in range(0, offs.shape[0], step):
         o = offs[s:s + step]
         query = out_set.coords.unsqueeze(0).repeat(o.shape[0], 1, 1)
         query[:, :, 1:] += o[:, None, :]
         found = in_set.lookup(query.reshape(-1, 4)).view(o.shape[0], n_out)
-        mask = found >= 0
-        in_parts.append(found[mask])
-        out_parts.append(out_rows.expand(o.shape[0], n_out)[mask])
-        count_parts.append(mask.sum(1))
-    in_idx = torch.cat(in_parts)
-    out_idx = torch.cat(out_parts)
-    counts = torch.cat(count_parts).tolist()
-    same = in_set is out_set
-    identity = [False] * kv
-    if same:
-        centre = (offs == 0).all(1).nonzero().flatten().tolist()
-        for i in centre:
-            identity[i] = counts[i] == n_out  # a cell always finds itself
-    return KernelMap(in_idx, out_idx, counts, identity, len(in_set), n_out)
+        parts.append(_match(torch.arange(s, s + o.shape[0], device=offs.device), found))
+    return tuple(torch.cat(p) for p in zip(*parts))
+
+
+def _pairs_linear(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Tensor):
+    """Look-up by key arithmetic: key(c + o) = key(c) + key-step(o) inside the padded box."""
+    n_out = len(out_set)
+    deltas = in_set.manager.key_delta(offs)
+    parts = []
+    step = max(1, _QUERY_ROWS // n_out)
+    for s in range(0, offs.shape[0], step):
+        q = out_set.keys[None, :] + deltas[s:s + step, None]
+        found = in_set.lookup_keys(q.reshape(-1)).view(q.shape)
+        parts.append(_match(torch.arange(s, s + q.shape[0], device=offs.device), found))
+    return tuple(torch.cat(p) for p in zip(*parts))
+
+
+def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Tensor, k: int,
+                   unit: int):
+    """One look-up per (dx, dy) column: the k z-neighbours of a cell are the next k sorted keys.
+
+    Keys have z fastest, so the input cells with z in [z + zmin, z + zmin + (k-1) unit] of one
+    (batch, x, y) column are contiguous in key order; with dilation 1 there are at most k of them.
+    """
+    device = offs.device
+    n_in = len(in_set)
+    # kernel index i = a + k b + k^2 c; the z offset depends on c only
+    zvals = offs[:: k * k, 2]  # z offset of c = 0..k-1
+    zmin = int(zvals.min())
+    base_offs = offs[: k * k].clone()  # c = 0 row: all (a, b)
+    base_offs[:, 2] = zmin
+    deltas = in_set.manager.key_delta(base_offs)
+    zlookup = torch.full((k,), -1, dtype=torch.long, device=device)
+    zlookup[((zvals - zmin) // unit)] = torch.arange(k, device=device)
+    sk = in_set.sorted_keys
+    parts = []
+    step = max(1, _QUERY_ROWS // (len(out_set) * k))
+    for s in range(0, k * k, step):
+        # queries in sorted order: each searchsorted walks the keys monotonically (cache friendly)
+        base = out_set.sorted_keys[None, :] + deltas[s:s + step, None]  # [B, n_out]
+        pos0 = torch.searchsorted(sk, base)
+        for j in range(k):
+            pos = (pos0 + j).clamp_(max=n_in - 1)
+            diff = sk[pos] - base
+            ok = (diff >= 0) & (diff <= (k - 1) * unit) & (pos0 + j < n_in)
+            if unit > 1:
+                ok &= torch.remainder(diff, unit) == 0
+            nz = ok.nonzero()
+            c = zlookup[diff[ok] // unit]
+            parts.append((nz[:, 0] + s + c * k * k, in_set.order[pos[ok]], out_set.order[nz[:, 1]]))
+    return tuple(torch.cat(p) for p in zip(*parts))

@@ -1,0 +1,38 @@
+"""Shared helpers of the benchmarks: timing and the machine's dense GEMM rate."""
+from __future__ import annotations
+
+import platform
+import time
+
+import torch
+
+
+def timeit(fn, repeat: int = 5, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` in seconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2]
+
+
+def gemm_rate(m: int, k: int, n: int, device="cpu", dtype=torch.float32, repeat: int = 5) -> float:
+    """Dense torch.mm rate [m, k] @ [k, n] in GMAC/s on this machine."""
+    a = torch.randn(m, k, device=device, dtype=dtype)
+    b = torch.randn(k, n, device=device, dtype=dtype)
+    t = timeit(lambda: torch.mm(a, b), repeat=repeat)
+    return m * k * n / t / 1e9
+
+
+def machine_line() -> str:
+    dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else platform.processor() or "cpu"
+    return (f"torch {torch.__version__}, threads {torch.get_num_threads()}, device: {dev}, "
+            f"{platform.machine()}")

@@ -1,0 +1,196 @@
+"""Per-layer-kind benchmark of the sparse convolutions on a realistic MinkUNeXt batch.
+
+16 street-like clouds of 4096 points in [-1, 1], cell 0.01. For each layer kind of MinkUNeXt:
+kernel-map build, forward and forward+backward times, MACs (kernel-map pairs x Cin x Cout),
+achieved GMAC/s and the fraction of this machine's dense GEMM rate measured in the same run
+(torch.mm [N_out, Cin] @ [Cin, Cout]). Run: python benchmarks/sparse_conv.py [--device cuda]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import torch
+
+from minkunext.data.toy import street_batch
+from minkunext.sparse import Conv3d, ConvTranspose3d, collate
+from minkunext.sparse.coords import CoordinateManager
+from minkunext.sparse.kernel_map import build_kernel_map
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import gemm_rate, machine_line, timeit  # noqa: E402
+
+# name, kind, kernel, stride, in tensor stride, Cin, Cout
+LAYERS = [
+    ("stem k5 1->32", "conv", 5, 1, 1, 1, 32),
+    ("down k2 s2 32->64", "conv", 2, 2, 1, 32, 64),
+    ("subm k3 64->256 (ts4)", "conv", 3, 1, 4, 64, 256),
+    ("subm k3 256->1024 (ts16)", "conv", 3, 1, 16, 256, 1024),
+    ("k1 128->512 (ts2)", "conv", 1, 1, 2, 128, 512),
+    ("convtr k2 s2 256->192 (ts16->8)", "convtr", 2, 2, 16, 256, 192),
+]
+
+
+def input_at(x, ts: int):
+    """The batch's cells at tensor stride ts (through strided convs, sharing the manager)."""
+    cur = x
+    while cur.stride < ts:
+        cur = Conv3d(cur.num_channels, 1, 2, stride=2).to(x.feats.device)(cur)
+    return cur
+
+
+def fresh_map_time(x_in, layer, out_set, repeat=3):
+    """Kernel-map build time with a cold cache."""
+    def build():
+        return build_kernel_map(x_in.cset, out_set, layer.kernel_size, layer.dilation,
+                                layer.transposed)
+    return timeit(build, repeat=repeat)
+
+
+def run_layer(x, spec, device, repeat):
+    name, kind, k, s, ts, cin, cout = spec
+    base = input_at(x, ts)
+    gen = torch.Generator().manual_seed(0)
+    feats = torch.randn(len(base), cin, generator=gen).to(device)
+    xin = base.replace(feats)
+    if kind == "conv":
+        layer = Conv3d(cin, cout, k, stride=s).to(device)
+        out_set = xin.cset if s == 1 else xin.manager.downsample(xin.cset, s)
+        fwd = lambda inp: layer(inp)  # noqa: E731
+    else:
+        layer = ConvTranspose3d(cin, cout, k, stride=s).to(device)
+        fine = input_at(x, ts // s)
+        out_set = fine.cset
+        fwd = lambda inp: layer(inp, out_set)  # noqa: E731
+    t_map = fresh_map_time(xin, layer, out_set)
+    y = fwd(xin)  # builds and caches the map
+    kmap = next(v for key, v in xin.manager.cache.items()
+                if key[0] == "kmap" and key[1] == xin.cset.id and key[2] == out_set.id)
+    macs = kmap.num_pairs * cin * cout
+    with torch.no_grad():
+        t_fwd = timeit(lambda: fwd(xin), repeat=repeat)
+    leaf = feats.clone().requires_grad_(True)
+    xg = xin.replace(leaf)
+    grad = torch.ones(len(y), cout, device=device)
+
+    def fwd_bwd():
+        layer.zero_grad(set_to_none=True)
+        out = fwd(xg)
+        out.feats.backward(grad)
+    t_fb = timeit(fwd_bwd, repeat=repeat)
+    rate = gemm_rate(max(len(y), 256), cin, cout, device=device)
+    return {
+        "layer": name, "cells_in": len(xin), "cells_out": len(y), "pairs": kmap.num_pairs,
+        "gmacs": macs / 1e9, "map_ms": t_map * 1e3, "fwd_ms": t_fwd * 1e3, "fwd_bwd_ms": t_fb * 1e3,
+        "fwd_gmac_s": macs / t_fwd / 1e9, "fwd_bwd_gmac_s": 3 * macs / t_fb / 1e9,
+        "gemm_gmac_s": rate, "fwd_frac": macs / t_fwd / 1e9 / rate,
+        "fwd_bwd_frac": 3 * macs / t_fb / 1e9 / rate,
+    }
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def memory_probe() -> dict:
+    """Peak memory of fwd+bwd of the k3 256->1024 layer vs input + output + weight grad
+    (CPU: peak-RSS increase in a fresh process, Linux only)."""
+    x = collate(street_batch(16), 0.01)
+    base = input_at(x, 16)
+    cin, cout = 256, 1024
+    layer = Conv3d(cin, cout, 3)
+    xin = base.replace(torch.randn(len(base), cin, requires_grad=True))
+    out_set = xin.cset
+    xin.manager.cached(("kmap", xin.cset.id, out_set.id, 3, 1, False),
+                       lambda: build_kernel_map(xin.cset, out_set, 3, 1, False))
+    grad = torch.ones(len(base), cout)
+    layer(xin).feats.backward(grad)  # warm-up: first-call allocations are not the layer's
+    layer.weight.grad = xin.feats.grad = None
+    with open("/proc/self/clear_refs", "w") as f:  # reset the peak-RSS mark (VmHWM)
+        f.write("5")
+    before = _status_kb("VmRSS") * 1024
+    y = layer(xin)
+    y.feats.backward(grad)
+    after = _status_kb("VmHWM") * 1024
+    useful = (xin.feats.numel() + y.feats.numel() + layer.weight.numel()) * 4
+    return {"peak_increase_mb": (after - before) / 2**20, "in_out_wgrad_mb": useful / 2**20,
+            "ratio": (after - before) / useful}
+
+
+def memory_probe_cuda() -> dict:
+    x = collate(street_batch(16), 0.01, device="cuda")
+    base = input_at(x, 16)
+    layer = Conv3d(256, 1024, 3).cuda()
+    xin = base.replace(torch.randn(len(base), 256, device="cuda", requires_grad=True))
+    y = layer(xin)  # build the map
+    del y
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    start = torch.cuda.memory_allocated()
+    y = layer(xin)
+    y.feats.backward(torch.ones_like(y.feats))
+    peak = torch.cuda.max_memory_allocated() - start
+    useful = (xin.feats.numel() + y.feats.numel() + layer.weight.numel()) * 4
+    return {"peak_increase_mb": peak / 2**20, "in_out_wgrad_mb": useful / 2**20,
+            "ratio": peak / useful}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.memory_only:
+        print(json.dumps(memory_probe()))
+        return
+    print(machine_line())
+    x = collate(street_batch(16), 0.01, device=args.device)
+    print(f"batch: 16 clouds x 4096 points -> {len(x)} cells at cell 0.01")
+    rows = [run_layer(x, spec, args.device, args.repeat) for spec in LAYERS]
+    hdr = (f"{'layer':34s} {'cells':>7s} {'pairs':>8s} {'GMAC':>6s} {'map ms':>7s} {'fwd ms':>7s} "
+           f"{'f+b ms':>7s} {'fwd GMAC/s':>10s} {'f+b GMAC/s':>10s} {'GEMM':>6s} {'fwd %':>6s} "
+           f"{'f+b %':>6s}")
+    print(hdr)
+    for r in rows:
+        print(f"{r['layer']:34s} {r['cells_out']:7d} {r['pairs']:8d} {r['gmacs']:6.2f} "
+              f"{r['map_ms']:7.1f} {r['fwd_ms']:7.1f} {r['fwd_bwd_ms']:7.1f} "
+              f"{r['fwd_gmac_s']:10.1f} {r['fwd_bwd_gmac_s']:10.1f} {r['gemm_gmac_s']:6.1f} "
+              f"{100 * r['fwd_frac']:6.1f} {100 * r['fwd_bwd_frac']:6.1f}")
+    total_map = sum(r["map_ms"] for r in rows)
+    total_fwd = sum(r["fwd_ms"] for r in rows)
+    print(f"kernel-map build / forward conv time over these layers: {total_map:.1f} / "
+          f"{total_fwd:.1f} ms = {100 * total_map / total_fwd:.1f} %")
+    if args.device == "cpu":
+        # fixed mmap threshold: large blocks are unmapped on free, so RSS follows live memory
+        env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
+        out = subprocess.run([sys.executable, __file__, "--memory-only", "--threads",
+                              str(args.threads)], capture_output=True, text=True, check=True,
+                             env=env)
+        mem = json.loads(out.stdout.strip().splitlines()[-1])
+    else:
+        mem = memory_probe_cuda()
+    print(f"memory, fwd+bwd subm k3 256->1024: peak increase {mem['peak_increase_mb']:.1f} MB vs "
+          f"input+output+weight grad {mem['in_out_wgrad_mb']:.1f} MB = {mem['ratio']:.2f}x")
+    try:
+        import spconv  # noqa: F401
+        print("spconv is importable, but the side-by-side run is not implemented yet")
+    except ImportError:
+        print("spconv: not importable, side-by-side skipped")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"layers": rows, "memory": mem, "machine": machine_line()}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
