@@ -3,57 +3,45 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .tensor import SparseTensor
 
 
-class _FeatureWise(nn.Module):
-    """Applies ``self.fn`` to the feature matrix; the cells are unchanged."""
-
-    fn: nn.Module
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace(self.fn(x.feats))
-
-
-class BatchNorm(_FeatureWise):
+class BatchNorm(nn.Module):
     """BatchNorm over all cells of the batch (``torch.nn.BatchNorm1d`` on the features)."""
 
     def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
         super().__init__()
         self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
-        self.fn = self.bn
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(self.bn(x.feats))
 
 
-class LayerNorm(_FeatureWise):
-    """LayerNorm of each cell over its channels (eps 1e-6, learnable weight and bias)."""
+class LayerNorm(nn.Module):
+    """LayerNorm of each cell over its channels (eps 1e-6, learnable ``weight`` and ``bias``)."""
 
     def __init__(self, num_features: int, eps: float = 1e-6):
         super().__init__()
-        self.ln = nn.LayerNorm(num_features, eps=eps)
-        self.fn = self.ln
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(num_features))
+        self.bias = nn.Parameter(torch.zeros(num_features))
 
-    @property
-    def weight(self) -> nn.Parameter:
-        return self.ln.weight
-
-    @property
-    def bias(self) -> nn.Parameter:
-        return self.ln.bias
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(F.layer_norm(x.feats, (x.num_channels,), self.weight, self.bias, self.eps))
 
 
-class ReLU(_FeatureWise):
-    def __init__(self):
-        super().__init__()
-        self.fn = nn.ReLU()
+class ReLU(nn.Module):
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(F.relu(x.feats))
 
 
-class GELU(_FeatureWise):
+class GELU(nn.Module):
     """Exact (erf) GELU."""
 
-    def __init__(self):
-        super().__init__()
-        self.fn = nn.GELU()
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(F.gelu(x.feats))
 
 
 def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:

@@ -1,0 +1,44 @@
+"""Embedding of float clouds into descriptors with a model."""
+from __future__ import annotations
+
+from typing import Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from .sparse import collate
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_size: float = 0.01,
+                 batch_size: int = 16, device: Optional[Union[str, torch.device]] = None,
+                 progress: bool = False) -> np.ndarray:
+    """Descriptors [len(clouds), D] of float clouds [N, 3] (benchmark's normalised frame); the
+    model in eval mode, no gradients, quantised as in training."""
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    if batch_size < 1:
+        raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+    for i, c in enumerate(clouds):
+        if np.asarray(c).shape[0] == 0:
+            raise ValueError(f"clouds[{i}]: has no points; a descriptor of nothing is undefined")
+    was_training = model.training
+    model.eval().to(device)
+    dtype = next(model.parameters()).dtype
+    out = []
+    starts = range(0, len(clouds), batch_size)
+    if progress:
+        from tqdm import tqdm
+        starts = tqdm(starts, desc="embedding", unit="batch")
+    try:
+        with torch.inference_mode():
+            for s in starts:
+                x = collate(clouds[s:s + batch_size], quantization_size, device=device, dtype=dtype)
+                out.append(model(x).float().cpu().numpy())
+    finally:
+        model.train(was_training)
+    dim = getattr(model, "descriptor_dim", 0)
+    return np.concatenate(out) if out else np.zeros((0, dim), dtype=np.float32)

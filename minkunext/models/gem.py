@@ -1,0 +1,28 @@
+"""Generalised-mean (GeM) pooling of a SparseTensor, one descriptor per batch item."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..sparse import SparseTensor, global_avg_pool
+
+
+class GeM(nn.Module):
+    """``(mean over cells of clamp(x, eps)^p)^(1/p)`` per batch item, ``p`` learnable (initial 3)."""
+
+    def __init__(self, p: float = 3.0, eps: float = 1e-6):
+        super().__init__()
+        self.p = nn.Parameter(torch.ones(1) * p)
+        self.eps = eps
+
+    def forward(self, x: SparseTensor) -> torch.Tensor:
+        counts = torch.bincount(x.coords[:, 0], minlength=x.batch_size)[: x.batch_size]
+        if bool((counts == 0).any()):
+            empty = (counts == 0).nonzero().flatten().tolist()
+            raise ValueError(f"batch items {empty} have no cells: a descriptor of nothing is "
+                             "undefined (drop empty clouds before embedding)")
+        pooled = global_avg_pool(x.replace(x.feats.clamp(min=self.eps).pow(self.p)))
+        return pooled.pow(1.0 / self.p)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p.item():.4f}, eps={self.eps}"

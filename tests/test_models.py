@@ -1,0 +1,177 @@
+"""Every registered model builds, runs forward + backward, and matches its published size."""
+import numpy as np
+import pytest
+import torch
+
+from minkunext import embed_clouds
+from minkunext.data.toy import street_batch
+from minkunext.models import (CheckpointError, MinkNeXtBlock, create_model, list_models,
+                              load_pretrained, model_entry, save_checkpoint)
+from minkunext.sparse import collate
+
+from conftest import random_cells
+
+SMALL = dict(planes=(8, 8, 16, 16, 12, 12, 8, 8), init_dim=8, descriptor_dim=16)
+
+
+def small_overrides(name):
+    if name.startswith("minkunext"):
+        return dict(SMALL)
+    if name == "minkloc3dv2":
+        return dict(planes=(8, 16, 8, 8), descriptor_dim=16)
+    return dict(planes=(8, 8, 8), descriptor_dim=16)
+
+
+def numel(model):
+    return sum(p.numel() for p in model.parameters())
+
+
+def test_minkunext_parameter_count():
+    assert numel(create_model("minkunext")) == 39_764_449
+
+
+@pytest.mark.parametrize("name,low,high", [("minkloc3dv2", 2.6e6, 2.7e6), ("minkloc3d", 1.0e6, 1.1e6)])
+def test_peer_parameter_counts(name, low, high):
+    assert low <= numel(create_model(name)) <= high
+
+
+@pytest.mark.parametrize("name", list_models())
+def test_every_model_forward_backward(name):
+    torch.manual_seed(0)
+    model = create_model(name, **small_overrides(name))
+    x = collate(street_batch(3, 512, seed=1), 0.01)
+    out = model(x)
+    assert out.shape == (3, model.descriptor_dim)
+    assert torch.isfinite(out).all()
+    out.sum().backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+def test_ablation_metadata():
+    names = list_models("ablation")
+    assert "minkunext-ablation-g3.2" in names and len(names) == 16
+    assert model_entry("minkunext-ablation-g3.2").oxford_ar1 == 96.3
+    assert model_entry("minkunext").oxford_ar1 == 97.5
+
+
+def test_unknown_name_and_bad_override():
+    with pytest.raises(ValueError, match="known models: .*minkunext"):
+        create_model("nope")
+    with pytest.raises(ValueError, match="'num_top_down'.*do not apply"):
+        create_model("minkunext", num_top_down=3)
+
+
+def test_empty_cloud_is_an_error():
+    model = create_model("minkunext", **SMALL)
+    clouds = street_batch(2, 256)
+    x = collate([clouds[0], np.zeros((0, 3)), clouds[1]], 0.01)
+    with pytest.raises(ValueError, match=r"batch items \[1\] have no cells"):
+        model(x)
+    with pytest.raises(ValueError, match=r"clouds\[1\]: has no points"):
+        embed_clouds(model, [clouds[0], np.zeros((0, 3))])
+
+
+def test_minknext_block_structure():
+    blk = MinkNeXtBlock(8, 16)
+    assert tuple(blk.conv.weight.shape) == (1, 8, 16)
+    assert tuple(blk.pwconv1.weight.shape) == (27, 16, 64)
+    assert tuple(blk.pwconv2.weight.shape) == (27, 64, 16)
+    assert blk.downsample is not None and MinkNeXtBlock(16, 16).downsample is None
+    x = random_cells(np.random.default_rng(0), (20, 5), channels=8, dtype=torch.float32)
+    # GELU after the residual sum: outputs can be negative but not below GELU's minimum
+    assert blk(x).feats.min() >= -0.17
+
+
+def test_pooling_is_in_batch_order():
+    model = create_model("minkunext", **SMALL).eval()
+    clouds = street_batch(3, 400, seed=2)
+    with torch.no_grad():
+        together = model(collate(clouds, 0.01))
+        alone = torch.cat([model(collate([c], 0.01)) for c in clouds])
+    assert torch.allclose(together, alone, atol=1e-5)
+
+
+def test_embed_clouds_shape_and_determinism():
+    model = create_model("minkunext", **SMALL)
+    clouds = street_batch(5, 300, seed=3)
+    a = embed_clouds(model, clouds, batch_size=2)
+    b = embed_clouds(model, clouds, batch_size=5)
+    assert a.shape == (5, 16) and np.allclose(a, b, atol=1e-5)
+    assert model.training  # mode restored
+
+
+def _authors_layout(model):
+    """Our state_dict written in the authors' MinkowskiEngine key layout, plus the unused modules."""
+    sd = {}
+    for k, v in model.state_dict().items():
+        if k.endswith(".weight") and v.dim() == 3:
+            k = k[: -len(".weight")] + ".kernel"
+            if v.shape[0] == 1:
+                v = v[0]  # k=1 kernels are 2-D in MinkowskiEngine
+        sd[k] = v.clone()
+    p6 = sd["block7.0.conv.kernel"].shape[-1]
+    init = sd["conv0p1s1.kernel"].shape[-1]
+    sd["convtr7p2s2.kernel"] = torch.randn(8, p6, p6)
+    for s in ("weight", "bias", "running_mean", "running_var"):
+        sd[f"bntr7.bn.{s}"] = torch.rand(p6)
+    sd["bntr7.bn.num_batches_tracked"] = torch.tensor(0)
+    sd["block8.0.conv.kernel"] = torch.randn(p6 + init, p6)
+    return sd
+
+
+def test_authors_key_count_full_size():
+    sd = _authors_layout(create_model("minkunext"))
+    assert len(sd) >= 150
+    assert tuple(sd["conv0p1s1.kernel"].shape) == (125, 1, 32)
+    assert tuple(sd["block1.0.conv.kernel"].shape) == (32, 32)
+    assert tuple(sd["block1.0.pwconv1.kernel"].shape) == (27, 32, 128)
+    assert "block1.0.downsample.0.kernel" not in sd and "block2.0.downsample.0.kernel" in sd
+    assert tuple(sd["final.kernel"].shape) == (128, 512) and tuple(sd["final.bias"].shape) == (1, 512)
+
+
+def test_load_authors_state_dict_width_reduced():
+    torch.manual_seed(0)
+    src = create_model("minkunext", planes=(8, 12, 16, 24, 20, 20, 12, 12), init_dim=8,
+                       descriptor_dim=24)
+    with torch.no_grad():
+        for m in src.modules():
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.uniform_(-0.1, 0.1)
+                m.running_var.uniform_(0.5, 1.5)
+        src.GeM_pool.p.fill_(2.5)
+    sd = _authors_layout(src)
+    model = load_pretrained(sd)
+    assert model.descriptor_dim == 24
+    clouds = street_batch(2, 300, seed=4)
+    assert np.allclose(embed_clouds(model, clouds), embed_clouds(src, clouds), atol=1e-6)
+
+
+def test_load_authors_errors():
+    sd = _authors_layout(create_model("minkunext", **SMALL))
+    bad = dict(sd)
+    del bad["block3.0.norm.weight"]
+    bad["extra.kernel"] = torch.zeros(1)
+    bad["block2.0.pwconv1.kernel"] = torch.zeros(27, 3, 3)
+    with pytest.raises(CheckpointError) as e:
+        load_pretrained(bad)
+    msg = str(e.value)
+    assert "missing (1): block3.0.norm.weight" in msg and "extra.weight" in msg
+    assert "wrongly shaped" in msg and "block2.0.pwconv1.weight" in msg
+    with pytest.raises(CheckpointError, match="not a MinkUNeXt"):
+        load_pretrained({"foo": torch.zeros(1)})
+
+
+def test_own_checkpoint_roundtrip(tmp_path):
+    model = create_model("minkloc3d", **small_overrides("minkloc3d"))
+    path = tmp_path / "m.pt"
+    save_checkpoint(model, path)
+    again = load_pretrained(path)
+    assert again.model_name == "minkloc3d"
+    clouds = street_batch(2, 200, seed=5)
+    assert np.allclose(embed_clouds(model, clouds), embed_clouds(again, clouds), atol=1e-6)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_pretrained(tmp_path / "junk.pt")
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_pretrained(tmp_path / "missing.pt")
