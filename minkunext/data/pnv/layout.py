@@ -1,0 +1,127 @@
+"""Reading and writing the benchmark layout: run folders, location CSVs and ``.bin`` submaps."""
+from __future__ import annotations
+
+import csv
+import io
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional, Sequence, Union
+
+import numpy as np
+
+from ..safe_pickle import atomic_write_bytes
+from .areas import Area
+
+PathLike = Union[str, os.PathLike]
+
+
+@dataclass
+class Locations:
+    """Rows of a location CSV: timestamps and (northing, easting) positions, in file order."""
+
+    timestamps: List[str]
+    northing: np.ndarray
+    easting: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.stack([self.northing, self.easting], 1)
+
+
+def read_locations(path: PathLike) -> Locations:
+    """A location CSV (header, then timestamp,northing,easting); errors name the file and row."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: location CSV not found")
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ValueError(f"{path}: empty CSV (expected a header timestamp,northing,easting)")
+    header = [h.strip().lower() for h in rows[0]]
+    missing = [c for c in ("timestamp", "northing", "easting") if c not in header]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing} in header {rows[0]}")
+    it, inn, ie = (header.index(c) for c in ("timestamp", "northing", "easting"))
+    ts, north, east = [], [], []
+    for line, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        try:
+            stamp = row[it].strip()
+            n, e = float(row[inn]), float(row[ie])
+        except (IndexError, ValueError):
+            raise ValueError(f"{path}: row {line}: expected timestamp,northing,easting with "
+                             f"numeric positions, got {row}") from None
+        if not (np.isfinite(n) and np.isfinite(e)):
+            raise ValueError(f"{path}: row {line}: non-finite position {row}")
+        ts.append(stamp)
+        north.append(n)
+        east.append(e)
+    return Locations(ts, np.asarray(north, dtype=np.float64), np.asarray(east, dtype=np.float64))
+
+
+def write_locations(path: PathLike, locations: Locations) -> None:
+    """Write a location CSV atomically."""
+    buf = io.StringIO()
+    buf.write("timestamp,northing,easting\n")
+    for t, n, e in zip(locations.timestamps, locations.northing, locations.easting):
+        buf.write(f"{t},{float(n)!r},{float(e)!r}\n")
+    atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def read_submap(path: PathLike, num_points: Optional[int] = 4096) -> np.ndarray:
+    """A benchmark ``.bin`` submap: float64 x, y, z -> [num_points, 3]."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: submap not found")
+    size = path.stat().st_size
+    if size % 24:
+        raise ValueError(f"{path}: {size} bytes is not a multiple of 24 (float64 x, y, z)")
+    pts = np.fromfile(path, dtype=np.float64).reshape(-1, 3)
+    if num_points is not None and pts.shape[0] != num_points:
+        raise ValueError(f"{path}: {pts.shape[0]} points, expected {num_points}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{path}: contains NaN or Inf")
+    return pts
+
+
+def write_submap(path: PathLike, points: np.ndarray) -> None:
+    """Write a float64 [N, 3] submap atomically."""
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"{path}: expected points [N, 3], got {pts.shape}")
+    atomic_write_bytes(path, pts.tobytes())
+
+
+def area_root(root: PathLike, area: Area) -> Path:
+    return Path(root) / area.folder
+
+
+def list_runs(root: PathLike, area: Area, names: Optional[Sequence[str]] = None) -> List[str]:
+    """Runs of ``area`` present under ``root``: ``names`` in that order, else every folder whose
+    name starts like the area's runs (sorted)."""
+    base = area_root(root, area)
+    if not base.is_dir():
+        raise FileNotFoundError(f"{base}: area folder of {area.name!r} not found")
+    if names is not None:
+        return [n for n in names if (base / n).is_dir()]
+    prefix = f"{area.name}_" if area.folder == "inhouse_datasets" else ""
+    return sorted(p.name for p in base.iterdir() if p.is_dir() and p.name.startswith(prefix))
+
+
+def submap_path(area: Area, run: str, subdir: str, timestamp: str) -> str:
+    """Path of a submap relative to the benchmark root, with '/'."""
+    return f"{area.folder}/{run}/{subdir}/{timestamp}.bin"
+
+
+def in_test_region(area: Area, northing: np.ndarray, easting: np.ndarray) -> np.ndarray:
+    """Whether each position lies in one of the area's test rectangles (strict)."""
+    mask = np.zeros(len(northing), dtype=bool)
+    for pn, pe in area.test_centres:
+        mask |= (np.abs(northing - pn) < area.test_half_size) & (np.abs(easting - pe) <
+                                                                  area.test_half_size)
+    return mask

@@ -1,0 +1,187 @@
+"""Training tuples (positives / non-negatives per training submap) for both protocols, stored
+in a safe format of our own (npz without pickled objects), and import / export of the released
+pickle formats through the restricted unpickler."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Sequence, Union
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..safe_pickle import TrainingTuple, atomic_write_bytes, dump, safe_load
+from .areas import Area, get_area
+from .layout import PathLike, in_test_region, list_runs, read_locations, submap_path
+
+PROTOCOLS = {"baseline": ("oxford",), "refined": ("oxford", "university", "residential")}
+
+
+def _csr(lists: Sequence[np.ndarray]):
+    indptr = np.zeros(len(lists) + 1, dtype=np.int64)
+    indptr[1:] = np.cumsum([len(x) for x in lists])
+    indices = np.concatenate([np.asarray(x, np.int64) for x in lists]) if lists else np.zeros(0, np.int64)
+    return indptr, indices
+
+
+@dataclass
+class TrainingSet:
+    """Training submaps with their positives and non-negatives (CSR arrays of indices)."""
+
+    paths: List[str]
+    timestamps: List[str]
+    positions: np.ndarray  # [N, 2] northing, easting
+    pos_indptr: np.ndarray
+    pos_indices: np.ndarray
+    nn_indptr: np.ndarray
+    nn_indices: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def positives(self, i: int) -> np.ndarray:
+        return self.pos_indices[self.pos_indptr[i]:self.pos_indptr[i + 1]]
+
+    def non_negatives(self, i: int) -> np.ndarray:
+        return self.nn_indices[self.nn_indptr[i]:self.nn_indptr[i + 1]]
+
+    def save(self, path: PathLike) -> None:
+        """npz (no pickled objects), written atomically."""
+        import io
+        buf = io.BytesIO()
+        np.savez_compressed(buf, paths=np.array(self.paths, dtype=str),
+                            timestamps=np.array(self.timestamps, dtype=str),
+                            positions=self.positions, pos_indptr=self.pos_indptr,
+                            pos_indices=self.pos_indices, nn_indptr=self.nn_indptr,
+                            nn_indices=self.nn_indices)
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path: PathLike) -> "TrainingSet":
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: training tuples not found")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return cls(list(map(str, z["paths"])), list(map(str, z["timestamps"])),
+                           z["positions"], z["pos_indptr"], z["pos_indices"], z["nn_indptr"],
+                           z["nn_indices"])
+        except (KeyError, ValueError, OSError) as e:
+            raise ValueError(f"{path}: not a minkunext training-tuple file ({e})") from None
+
+    @classmethod
+    def from_lists(cls, paths, timestamps, positions, positives, non_negatives) -> "TrainingSet":
+        pi, px = _csr(positives)
+        ni, nx = _csr(non_negatives)
+        return cls(list(paths), list(timestamps), np.asarray(positions, np.float64), pi, px, ni, nx)
+
+
+def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius=None) -> TrainingSet:
+    """Tuples of one area's training part: every submap of its training runs outside the test
+    rectangles; positives within the positive radius (itself excluded), non-negatives within
+    the non-negative radius (itself included), as the released generators do."""
+    area = get_area(area)
+    if area.train_dir is None:
+        raise ValueError(f"area {area.name!r} has no training part")
+    root = Path(root)
+    runs = list_runs(root, area)
+    if area.drop_last_train_run and runs:
+        runs = runs[:-1]
+    paths, stamps, xy = [], [], []
+    for run in runs:
+        loc = read_locations(root / area.folder / run / area.train_csv)
+        keep = ~in_test_region(area, loc.northing, loc.easting)
+        for i in np.nonzero(keep)[0]:
+            paths.append(submap_path(area, run, area.train_dir, loc.timestamps[i]))
+            stamps.append(loc.timestamps[i])
+            xy.append(loc.xy[i])
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    r_pos = area.positive_radius if positive_radius is None else positive_radius
+    if len(xy):
+        tree = cKDTree(xy)
+        pos = tree.query_ball_point(xy, r=r_pos)
+        nn = tree.query_ball_point(xy, r=area.non_negative_radius)
+    else:
+        pos, nn = [], []
+    positives = [np.array(sorted(set(p) - {i}), np.int64) for i, p in enumerate(pos)]
+    non_negatives = [np.array(sorted(n), np.int64) for n in nn]
+    return TrainingSet.from_lists(paths, stamps, xy, positives, non_negatives)
+
+
+def build_training_tuples(root: PathLike, protocol: str = "baseline",
+                          oxford_positive_radius: float = 10.0) -> TrainingSet:
+    """Tuples of a protocol: ``baseline`` (Oxford) or ``refined`` (+ University, Residential
+    training parts at 12.5 m); indices are global, positives never cross areas."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: unknown {protocol!r}, expected one of {sorted(PROTOCOLS)}")
+    parts = []
+    for name in PROTOCOLS[protocol]:
+        radius = oxford_positive_radius if name == "oxford" else None
+        parts.append(area_training_tuples(root, name, radius))
+    return concat_training_sets(parts)
+
+
+def concat_training_sets(parts: Sequence[TrainingSet]) -> TrainingSet:
+    paths, stamps, xy, pos, nn, offset = [], [], [], [], [], 0
+    for t in parts:
+        paths += t.paths
+        stamps += t.timestamps
+        xy.append(t.positions)
+        pos += [t.positives(i) + offset for i in range(len(t))]
+        nn += [t.non_negatives(i) + offset for i in range(len(t))]
+        offset += len(t)
+    xy = np.concatenate(xy) if xy else np.zeros((0, 2))
+    return TrainingSet.from_lists(paths, stamps, xy, pos, nn)
+
+
+def export_pointnetvlad_pickle(ts: TrainingSet, path: PathLike) -> None:
+    """PointNetVLAD's dict-of-dicts: i -> {'query', 'positives', 'negatives'} (negatives are all
+    submaps outside the non-negative radius)."""
+    everything = np.arange(len(ts))
+    out = {}
+    for i in range(len(ts)):
+        neg = np.setdiff1d(everything, ts.non_negatives(i), assume_unique=True)
+        out[i] = {"query": ts.paths[i], "positives": ts.positives(i).tolist(),
+                  "negatives": neg.tolist()}
+    dump(out, path)
+
+
+def import_training_pickle(path: PathLike) -> TrainingSet:
+    """Read a PointNetVLAD dict-of-dicts or MinkLoc-style TrainingTuple pickle (restricted)."""
+    path = Path(path)
+    obj = safe_load(path, allow_numpy=True, allow_training_tuples=True)
+    if not isinstance(obj, dict) or not obj:
+        raise ValueError(f"{path}: expected a non-empty dict index -> record")
+    keys = sorted(obj)
+    if keys != list(range(len(keys))):
+        raise ValueError(f"{path}: record indices are not 0..{len(keys) - 1}")
+    first = obj[keys[0]]
+    paths, stamps, xy, pos, nn = [], [], [], [], []
+    if isinstance(first, TrainingTuple):
+        for k in keys:
+            t = obj[k]
+            if not isinstance(t, TrainingTuple):
+                raise ValueError(f"{path}: record {k} is not a TrainingTuple")
+            paths.append(str(t.rel_scan_filepath))
+            stamps.append(str(t.timestamp))
+            xy.append(np.asarray(t.position, np.float64)[:2])
+            pos.append(np.sort(t.positives))
+            nn.append(np.sort(t.non_negatives))
+    elif isinstance(first, dict):
+        everything = np.arange(len(keys))
+        for k in keys:
+            r = obj[k]
+            if not isinstance(r, dict) or not {"query", "positives", "negatives"} <= set(r):
+                raise ValueError(f"{path}: record {k}: expected query/positives/negatives")
+            paths.append(str(r["query"]))
+            stamps.append(Path(str(r["query"])).stem)
+            xy.append([r.get("northing", np.nan), r.get("easting", np.nan)])
+            pos.append(np.sort(np.asarray(r["positives"], np.int64)))
+            nn.append(np.setdiff1d(everything, np.asarray(r["negatives"], np.int64)))
+    else:
+        raise ValueError(f"{path}: records are {type(first).__name__}, expected dict or TrainingTuple")
+    return TrainingSet.from_lists(paths, stamps, np.asarray(xy, np.float64).reshape(-1, 2), pos, nn)
+
+
+__all__ = ["TrainingSet", "build_training_tuples", "area_training_tuples", "PROTOCOLS",
+           "export_pointnetvlad_pickle", "import_training_pickle", "concat_training_sets"]

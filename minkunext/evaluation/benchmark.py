@@ -1,0 +1,92 @@
+"""Evaluate a model on benchmark areas: embed every submap once, then the recall protocol."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Dict, List, Sequence
+
+import numpy as np
+from torch import nn
+
+from ..data.pnv import build_evaluation_sets, get_area, read_submap
+from ..embedding import embed_clouds
+from .recall import evaluate_descriptors
+
+log = logging.getLogger(__name__)
+
+
+def _drop_entries(database_sets, query_sets, bad: set):
+    """Remove submaps whose file is in ``bad`` from both sets, re-indexing the positives."""
+    new_db, remap = [], []
+    for d in database_sets:
+        keep = [k for k in sorted(d) if d[k]["query"] not in bad]
+        remap.append({old: new for new, old in enumerate(keep)})
+        new_db.append({new: d[old] for new, old in enumerate(keep)})
+    new_q = []
+    for qs in query_sets:
+        out = {}
+        for k in sorted(qs):
+            q = qs[k]
+            if q["query"] in bad:
+                continue
+            entry = {key: v for key, v in q.items() if not isinstance(key, int)}
+            for run, pos in q.items():
+                if isinstance(run, int):
+                    entry[run] = [remap[run][p] for p in pos if p in remap[run]]
+            out[len(out)] = entry
+        new_q.append(out)
+    return new_db, new_q
+
+
+def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, device=None,
+                  skip_bad: bool = False, quantization_size: float = 0.01,
+                  progress: bool = True) -> dict:
+    """Recall figures of one area; with ``skip_bad`` unreadable submaps are skipped and listed."""
+    area = get_area(area)
+    root = Path(benchmark_root)
+    db_sets, q_sets = build_evaluation_sets(root, area, check_files=not skip_bad)
+    paths = sorted({e["query"] for d in db_sets for e in d.values()} |
+                   {e["query"] for d in q_sets for e in d.values()})
+    clouds, good, skipped = [], [], []
+    for p in paths:
+        try:
+            clouds.append(read_submap(root / p, area.points_per_submap))
+            good.append(p)
+        except (ValueError, FileNotFoundError) as e:
+            if not skip_bad:
+                raise
+            log.warning("skipping %s", e)
+            skipped.append(str(e))
+    if skipped:
+        bad = set(paths) - set(good)
+        db_sets, q_sets = _drop_entries(db_sets, q_sets, bad)
+    desc = embed_clouds(model, clouds, quantization_size, batch_size, device, progress=progress)
+    row = {p: i for i, p in enumerate(good)}
+    db_desc = [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(len(d), -1) for d in db_sets]
+    q_desc = [desc[[row[q[k]["query"]] for k in sorted(q)]].reshape(len(q), -1) for q in q_sets]
+    result = evaluate_descriptors(db_sets, q_sets, db_desc, q_desc)
+    result["area"] = area.name
+    result["skipped"] = skipped
+    result["num_submaps"] = len(good)
+    return result
+
+
+def evaluate(model: nn.Module, benchmark_root, areas: Sequence[str] = ("oxford", "university",
+                                                                         "residential", "business"),
+             batch_size: int = 16, device=None, skip_bad: bool = False,
+             progress: bool = True) -> Dict[str, dict]:
+    """Per-area results and their mean (areas weighted equally) under key ``'mean'``."""
+    results = {a if isinstance(a, str) else a.name: evaluate_area(
+        model, benchmark_root, a, batch_size, device, skip_bad, progress=progress) for a in areas}
+    results["mean"] = mean_of(results)
+    return results
+
+
+def mean_of(results: Dict[str, dict]) -> dict:
+    per = [r for k, r in results.items() if k != "mean"]
+    return {"ar@1": float(np.mean([r["ar@1"] for r in per])),
+            "ar@1%": float(np.mean([r["ar@1%"] for r in per])),
+            "recall_at_n": [float(v) for v in np.mean([r["recall_at_n"] for r in per], axis=0)]}
+
+
+__all__: List[str] = ["evaluate", "evaluate_area", "mean_of"]

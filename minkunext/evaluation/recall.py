@@ -1,0 +1,78 @@
+"""The PointNetVLAD recall protocol on precomputed descriptors (exact L2 search with FAISS)."""
+from __future__ import annotations
+
+from typing import Dict, List, Sequence
+
+import numpy as np
+
+
+def _search(database: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    """Indices [len(queries), k] of the k nearest database rows (exact L2)."""
+    import faiss
+    index = faiss.IndexFlatL2(database.shape[1])
+    index.add(np.ascontiguousarray(database, dtype=np.float32))
+    _, idx = index.search(np.ascontiguousarray(queries, dtype=np.float32), k)
+    return idx
+
+
+def brute_force_search(database: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    """Reference search: full distance matrix and a stable sort."""
+    d = ((queries[:, None, :].astype(np.float64) - database[None].astype(np.float64)) ** 2).sum(-1)
+    return np.argsort(d, axis=1, kind="stable")[:, :k]
+
+
+def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: Sequence[Dict[int, dict]],
+                         database_descriptors: Sequence[np.ndarray],
+                         query_descriptors: Sequence[np.ndarray], num_neighbours: int = 25,
+                         search=_search) -> dict:
+    """Recall@1..num_neighbours, AR@1 and AR@1% averaged with equal weight over every (database
+    run i, query run j != i) pair that has at least one query with a true neighbour in i;
+    queries without a true neighbour are skipped."""
+    n_runs = len(database_sets)
+    if not (len(query_sets) == len(database_descriptors) == len(query_descriptors) == n_runs):
+        raise ValueError("evaluate_descriptors: database_sets, query_sets and both descriptor "
+                         "lists must have one entry per run")
+    for r in range(n_runs):
+        if len(database_descriptors[r]) != len(database_sets[r]):
+            raise ValueError(f"database_descriptors[{r}]: {len(database_descriptors[r])} rows for "
+                             f"{len(database_sets[r])} database entries")
+        if len(query_descriptors[r]) != len(query_sets[r]):
+            raise ValueError(f"query_descriptors[{r}]: {len(query_descriptors[r])} rows for "
+                             f"{len(query_sets[r])} queries")
+    recalls: List[np.ndarray] = []
+    one_percent: List[float] = []
+    num_queries = 0
+    for i in range(n_runs):
+        db = np.asarray(database_descriptors[i])
+        if len(db) == 0:
+            continue
+        threshold = max(int(round(len(db) / 100.0)), 1)
+        k = min(num_neighbours, len(db))
+        for j in range(n_runs):
+            if i == j or len(query_sets[j]) == 0:
+                continue
+            keys = sorted(query_sets[j])
+            truth = [query_sets[j][q].get(i, []) for q in keys]
+            use = [n for n, t in enumerate(truth) if len(t) > 0]
+            if not use:
+                continue
+            qd = np.asarray(query_descriptors[j])[use]
+            idx = search(db, qd, k)
+            hits = np.zeros(num_neighbours)
+            pct = 0
+            for row, n in zip(idx, use):
+                true = set(truth[n])
+                found = [r for r, v in enumerate(row) if int(v) in true]
+                if found:
+                    hits[found[0]] += 1
+                if any(int(v) in true for v in row[:threshold]):
+                    pct += 1
+            recalls.append(np.cumsum(hits) / len(use) * 100.0)
+            one_percent.append(pct / len(use) * 100.0)
+            num_queries += len(use)
+    if not recalls:
+        raise ValueError("evaluate_descriptors: no query has a true neighbour in another run")
+    recall = np.mean(recalls, axis=0)
+    return {"recall_at_n": [float(v) for v in recall], "ar@1": float(recall[0]),
+            "ar@1%": float(np.mean(one_percent)), "num_pairs": len(recalls),
+            "num_queries": int(num_queries)}

@@ -1,0 +1,250 @@
+"""Benchmark layout, evaluation sets, training tuples, restricted pickles and the recall protocol."""
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minkunext.data.pnv import (AREAS, Area, TrainingSet, build_evaluation_sets,
+                                build_training_tuples, export_pointnetvlad_pickle,
+                                import_training_pickle, load_evaluation_sets, read_locations,
+                                read_submap, save_evaluation_sets, write_locations, write_submap)
+from minkunext.data.pnv.layout import Locations
+from minkunext.data.safe_pickle import TrainingTuple, safe_load
+from minkunext.evaluation import brute_force_search, evaluate_descriptors
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "pnv_eval_metadata"
+needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/data absent")
+
+
+def _rebuild_root(tmp_path, db_sets, area):
+    """Location CSVs + empty .bin placeholders from published database sets."""
+    for d in db_sets:
+        rows = [d[k] for k in sorted(d)]
+        run_dir = tmp_path / Path(rows[0]["query"]).parent.parent
+        stamps = [Path(r["query"]).stem for r in rows]
+        write_locations(run_dir / area.test_csv, Locations(
+            stamps, np.array([r["northing"] for r in rows]), np.array([r["easting"] for r in rows])))
+        (run_dir / area.test_dir).mkdir(parents=True, exist_ok=True)
+        for r in rows:
+            (tmp_path / r["query"]).touch()
+
+
+@needs_shared
+@pytest.mark.shared_data
+@pytest.mark.parametrize("area", ["oxford", "business", "residential"])
+def test_evaluation_sets_reproduce_published(tmp_path, area):
+    db_pub, q_pub = load_evaluation_sets(SHARED / f"{area}_evaluation_database.pickle",
+                                         SHARED / f"{area}_evaluation_query.pickle")
+    _rebuild_root(tmp_path, db_pub, AREAS[area])
+    db, q = build_evaluation_sets(tmp_path, area)
+    assert len(db) == len(db_pub) and len(q) == len(q_pub)
+    assert db == db_pub
+    for ours, pub in zip(q, q_pub):
+        assert sorted(ours) == sorted(pub)
+        for k in pub:
+            a, b = ours[k], pub[k]
+            assert a["query"] == b["query"] and a["northing"] == b["northing"]
+            assert {r for r in a if isinstance(r, int)} == {r for r in b if isinstance(r, int)}
+            for r in b:
+                if isinstance(r, int):
+                    assert sorted(a[r]) == sorted(b[r]), (k, r)
+    if area == "oxford":
+        assert sum(map(len, db)) == 9492 and sum(map(len, q)) == 3030
+    # descriptors = positions: Recall@1 = 100 %
+    dd = [np.array([[v["northing"], v["easting"]] for _, v in sorted(x.items())]) - [5.7e6, 6.2e5]
+          for x in db]
+    qd = [np.array([[v["northing"], v["easting"]] for _, v in sorted(x.items())]).reshape(-1, 2)
+          - [5.7e6, 6.2e5] for x in q]
+    res = evaluate_descriptors(db, q, dd, qd)
+    assert res["ar@1"] == 100.0 and res["ar@1%"] == 100.0
+
+
+def _toy_sets(rng, runs=4, n=40):
+    db, q, dd, qd = [], [], [], []
+    pos = rng.uniform(0, 300, (n, 2))
+    for r in range(runs):
+        p = pos + rng.normal(0, 3, pos.shape)
+        db.append({i: {"query": f"r{r}/{i}.bin", "northing": p[i, 0], "easting": p[i, 1]}
+                   for i in range(n)})
+        dd.append(p + rng.normal(0, 8, p.shape))
+    for j in range(runs):
+        qs = {}
+        for i in range(0, n, 2):
+            e = dict(db[j][i])
+            for r in range(runs):
+                if r != j:
+                    d = np.hypot(*(np.array([[v["northing"], v["easting"]] for v in db[r].values()])
+                                   - [e["northing"], e["easting"]]).T)
+                    e[r] = np.nonzero(d <= 25)[0].tolist()
+            qs[len(qs)] = e
+        q.append(qs)
+        qd.append(dd[j][::2] + rng.normal(0, 5, (len(qs), 2)))
+    return db, q, dd, qd
+
+
+def _naive_protocol(db, q, dd, qd):
+    """A direct transcription of the published loop (for comparison)."""
+    recall_sum, opr_sum, pairs = np.zeros(25), 0.0, 0
+    for m in range(len(db)):
+        for n in range(len(q)):
+            if m == n:
+                continue
+            thr = max(int(round(len(dd[m]) / 100.0)), 1)
+            rec, evaluated, one = np.zeros(25), 0, 0
+            for i in range(len(qd[n])):
+                true = q[n][i][m]
+                if not true:
+                    continue
+                evaluated += 1
+                d = ((dd[m] - qd[n][i]) ** 2).sum(1)
+                idx = np.argsort(d, kind="stable")[:25]
+                for j, v in enumerate(idx):
+                    if v in true:
+                        rec[j] += 1
+                        break
+                if set(idx[:thr]) & set(true):
+                    one += 1
+            if evaluated:
+                recall_sum += np.cumsum(rec) / evaluated * 100
+                opr_sum += one / evaluated * 100
+                pairs += 1
+    return recall_sum / pairs, opr_sum / pairs, pairs
+
+
+def test_recall_matches_naive_loop(rng):
+    db, q, dd, qd = _toy_sets(rng)
+    res = evaluate_descriptors(db, q, dd, qd)
+    ref = evaluate_descriptors(db, q, dd, qd, search=brute_force_search)
+    rec, opr, pairs = _naive_protocol(db, q, dd, qd)
+    assert np.allclose(res["recall_at_n"], rec) and np.allclose(ref["recall_at_n"], rec)
+    assert np.isclose(res["ar@1%"], opr) and res["num_pairs"] == pairs == 12
+    assert 0 < res["ar@1"] < 100  # noisy descriptors: neither trivial nor broken
+    assert len(res["recall_at_n"]) == 25 and res["recall_at_n"][-1] >= res["ar@1"]
+
+
+def test_recall_bad_input(rng):
+    db, q, dd, qd = _toy_sets(rng)
+    with pytest.raises(ValueError, match=r"database_descriptors\[1\]"):
+        evaluate_descriptors(db, q, [dd[0], dd[1][:3], dd[2], dd[3]], qd)
+
+
+def _toy_area(root, runs=3, per_run=30, seed=0):
+    """A small Oxford-like area (test and training folders) under ``root``."""
+    rng = np.random.default_rng(seed)
+    area = Area(name="toy", folder="toy", test_runs=None, test_dir="test", test_csv="test.csv",
+                train_dir="train", train_csv="train.csv", test_centres=((100.0, 100.0),),
+                test_half_size=60.0, drop_last_train_run=True)
+    track = np.stack([np.linspace(0, 300, per_run), np.full(per_run, 100.0)], 1)
+    for r in range(runs):
+        for sub, csvname in (("test", "test.csv"), ("train", "train.csv")):
+            p = track + rng.normal(0, 2, track.shape)
+            stamps = [str(1000 * r + i) for i in range(per_run)]
+            write_locations(root / "toy" / f"run{r}" / csvname, Locations(stamps, p[:, 0], p[:, 1]))
+            for s in stamps:
+                write_submap(root / "toy" / f"run{r}" / sub / f"{s}.bin",
+                             rng.uniform(-1, 1, (4096, 3)))
+    return area
+
+
+def test_toy_area_sets_and_tuples(tmp_path):
+    area = _toy_area(tmp_path)
+    db, q = build_evaluation_sets(tmp_path, area)
+    assert [len(d) for d in db] == [30, 30, 30]
+    assert all(0 < len(x) < 30 for x in q)
+    for qs in q:
+        for e in qs.values():
+            assert abs(e["northing"] - 100) < 60
+    out_db, out_q = save_evaluation_sets(db, q, tmp_path / "sets", "toy")
+    assert load_evaluation_sets(out_db, out_q) == (db, q)
+    from minkunext.data.pnv.tuples import area_training_tuples
+    ts = area_training_tuples(tmp_path, area)
+    assert len(ts) > 0 and all(not p.startswith("toy/run2/") for p in ts.paths)  # last run dropped
+    for i in range(len(ts)):
+        d = np.hypot(*(ts.positions - ts.positions[i]).T)
+        assert sorted(ts.positives(i)) == sorted(set(np.nonzero(d <= 10)[0]) - {i})
+        assert sorted(ts.non_negatives(i)) == sorted(np.nonzero(d <= 50)[0])
+    ts.save(tmp_path / "t.npz")
+    again = TrainingSet.load(tmp_path / "t.npz")
+    assert again.paths == ts.paths and np.array_equal(again.pos_indices, ts.pos_indices)
+    export_pointnetvlad_pickle(ts, tmp_path / "pnv.pickle")
+    back = import_training_pickle(tmp_path / "pnv.pickle")
+    assert np.array_equal(back.nn_indices, ts.nn_indices) and back.paths == ts.paths
+
+
+def test_minkloc_training_tuple_pickle(tmp_path):
+    # a MinkLoc-style pickle refers to its own TrainingTuple class; we rebuild it from attributes
+    import sys
+    import types
+    mod = types.ModuleType("datasets_base_fake")
+
+    class FakeTuple:  # stands in for datasets.base_datasets.TrainingTuple
+        def __init__(self, **kw):
+            self.__dict__.update(kw)
+    FakeTuple.__module__ = mod.__name__
+    FakeTuple.__qualname__ = FakeTuple.__name__ = "TrainingTuple"
+    mod.TrainingTuple = FakeTuple
+    sys.modules[mod.__name__] = mod
+    try:
+        recs = {i: FakeTuple(id=i, timestamp=100 + i, rel_scan_filepath=f"a/{i}.bin",
+                             positives=np.array([1 - i]), non_negatives=np.array([0, 1]),
+                             position=np.array([1.0 * i, 2.0])) for i in range(2)}
+        (tmp_path / "ml.pickle").write_bytes(pickle.dumps(recs))
+    finally:
+        del sys.modules[mod.__name__]
+    ts = import_training_pickle(tmp_path / "ml.pickle")
+    assert ts.paths == ["a/0.bin", "a/1.bin"] and ts.positives(0).tolist() == [1]
+
+
+def test_restricted_unpickler_refuses_code(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (print, ("owned",))
+    (tmp_path / "evil.pickle").write_bytes(pickle.dumps([Evil()]))
+    with pytest.raises(ValueError, match="evil.pickle.*builtins.print"):
+        safe_load(tmp_path / "evil.pickle")
+    with pytest.raises(ValueError, match="evil.pickle"):
+        load_evaluation_sets(tmp_path / "evil.pickle", tmp_path / "evil.pickle")
+    assert TrainingTuple  # the only class a training pickle may name
+
+
+def test_layout_bad_input(tmp_path):
+    (tmp_path / "a.bin").write_bytes(b"\0" * 25)
+    with pytest.raises(ValueError, match="a.bin: 25 bytes is not a multiple of 24"):
+        read_submap(tmp_path / "a.bin")
+    write_submap(tmp_path / "b.bin", np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="b.bin: 10 points, expected 4096"):
+        read_submap(tmp_path / "b.bin")
+    (tmp_path / "c.csv").write_text("timestamp,northing\n1,2\n")
+    with pytest.raises(ValueError, match=r"c.csv: missing column\(s\) \['easting'\]"):
+        read_locations(tmp_path / "c.csv")
+    (tmp_path / "d.csv").write_text("timestamp,northing,easting\n1,2,abc\n")
+    with pytest.raises(ValueError, match="d.csv: row 2"):
+        read_locations(tmp_path / "d.csv")
+    with pytest.raises(FileNotFoundError, match="toy"):
+        build_evaluation_sets(tmp_path, Area(name="toy", folder="toy", test_runs=None,
+                                             test_dir="t", test_csv="t.csv"))
+    with pytest.raises(ValueError, match="protocol"):
+        build_training_tuples(tmp_path, "nope")
+
+
+def test_evaluate_model_end_to_end(tmp_path):
+    from minkunext.evaluation.benchmark import evaluate_area
+    from minkunext.evaluation.report import results_markdown, write_results
+    from minkunext.models import create_model
+    area = _toy_area(tmp_path, runs=3, per_run=12)
+    bad = tmp_path / "toy" / "run1" / "test" / "1003.bin"
+    bad.write_bytes(b"\0" * 48)
+    model = create_model("minkunext", planes=(8, 8, 16, 16, 12, 12, 8, 8), init_dim=8,
+                         descriptor_dim=16)
+    with pytest.raises(ValueError, match="1003.bin"):
+        evaluate_area(model, tmp_path, area, progress=False)
+    res = evaluate_area(model, tmp_path, area, skip_bad=True, progress=False)
+    assert len(res["skipped"]) == 1 and "1003.bin" in res["skipped"][0]
+    assert res["num_submaps"] == 35 and 0 <= res["ar@1"] <= 100
+    results = {"oxford": res, "mean": {"ar@1": res["ar@1"], "ar@1%": res["ar@1%"],
+                                       "recall_at_n": res["recall_at_n"]}}
+    md = results_markdown(results)
+    assert "MinkUNeXt baseline (paper)" in md and "97.5 / 99.3" in md
+    files = write_results(results, tmp_path / "out")
+    assert files["plot"].read_bytes()[:4] == b"\x89PNG"
