@@ -31,6 +31,65 @@ def _cmd_embed_smoke(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_model(args: argparse.Namespace):
+    import torch
+
+    from .models import create_model, load_pretrained
+    if args.checkpoint:
+        model = load_pretrained(args.checkpoint, name=args.model if args.model_given else None)
+        trained = True
+    else:
+        torch.manual_seed(0)
+        model = create_model(args.model)
+        trained = False
+    return model, trained
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation.benchmark import evaluate
+    from .evaluation.report import results_markdown, write_results
+    args.model_given = args.model is not None
+    args.model = args.model or "minkunext"
+    model, trained = _load_model(args)
+    if not trained:
+        print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
+    results = evaluate(model, args.root, areas=args.areas, batch_size=args.batch_size,
+                       device=args.device, skip_bad=args.skip_bad)
+    label = args.checkpoint or f"{args.model} (untrained)"
+    print(results_markdown(results, label=label))
+    for area, r in results.items():
+        if r.get("skipped"):
+            print(f"{area}: skipped {len(r['skipped'])} bad file(s):")
+            for s in r["skipped"]:
+                print(f"  {s}")
+    if args.out:
+        files = write_results(results, args.out, label=label)
+        print("wrote " + ", ".join(str(p) for p in files.values()))
+    return 0
+
+
+def _cmd_eval_sets(args: argparse.Namespace) -> int:
+    from .data.pnv import build_evaluation_sets, save_evaluation_sets
+    for area in args.areas:
+        db, q = build_evaluation_sets(args.root, area)
+        paths = save_evaluation_sets(db, q, args.out, area)
+        print(f"{area}: {len(db)} runs, {sum(map(len, db))} database submaps, "
+              f"{sum(map(len, q))} queries -> {paths[0]}, {paths[1]}")
+    return 0
+
+
+def _cmd_tuples(args: argparse.Namespace) -> int:
+    from .data.pnv import build_training_tuples, export_pointnetvlad_pickle
+    ts = build_training_tuples(args.root, args.protocol)
+    ts.save(args.out)
+    npos = sum(len(ts.positives(i)) for i in range(len(ts)))
+    print(f"{args.protocol}: {len(ts)} training submaps, {npos} positive pairs -> {args.out}")
+    if args.pickle:
+        export_pointnetvlad_pickle(ts, args.pickle)
+        print(f"also wrote PointNetVLAD pickle {args.pickle}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -40,6 +99,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default="minkunext")
     p.add_argument("--clouds", type=int, default=4)
     p.set_defaults(func=_cmd_embed_smoke)
+    areas = ["oxford", "university", "residential", "business"]
+    p = sub.add_parser("evaluate", help="recall table of a model on a PointNetVLAD-layout folder")
+    p.add_argument("--root", required=True, help="benchmark root (holds oxford/, inhouse_datasets/)")
+    p.add_argument("--areas", nargs="+", default=areas, choices=areas)
+    p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
+    p.add_argument("--model", default=None, help="registered model name (default minkunext)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--device", default=None)
+    p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps, list them")
+    p.add_argument("--out", help="folder for results.md, results.json, recall.png")
+    p.set_defaults(func=_cmd_evaluate)
+    p = sub.add_parser("eval-sets", help="write the evaluation pickles of areas")
+    p.add_argument("--root", required=True)
+    p.add_argument("--areas", nargs="+", default=areas, choices=areas)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_cmd_eval_sets)
+    p = sub.add_parser("tuples", help="training tuples of a protocol (npz; optional pickle)")
+    p.add_argument("--root", required=True)
+    p.add_argument("--protocol", default="baseline", choices=["baseline", "refined"])
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--pickle", help="also export PointNetVLAD's dict-of-dicts pickle here")
+    p.set_defaults(func=_cmd_tuples)
     return ap
 
 
