@@ -1,0 +1,133 @@
+"""Scan readers and the submap maker, on generated fixtures and (when present) real scans."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minkunext.data.preprocess import fit_ground_plane, ground_fraction, ground_mask, make_submap
+from minkunext.data.readers import read_kitti_poses, read_points, read_pose_csv
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real absent")
+
+
+def street_scan(rng, n=40000, tilt=0.02):
+    """A metric street scene: a tilted ground plane, two facades, poles, a tree crown."""
+    g = rng.uniform(-30, 30, (n // 2, 2))
+    ground = np.c_[g, tilt * g[:, 0] - 1.7 + rng.normal(0, 0.03, len(g))]
+    walls = []
+    for y in (-8.0, 9.0):
+        w = np.c_[rng.uniform(-30, 30, n // 6), np.full(n // 6, y), rng.uniform(-1.5, 10, n // 6)]
+        w[:, 2] += tilt * w[:, 0]
+        walls.append(w)
+    crown = rng.normal([5, 4, 4], [1.5, 1.5, 1.0], (n // 6, 3))
+    return np.concatenate([ground, *walls, crown])
+
+
+def assert_valid_submap(s, n=4096):
+    assert s.shape == (n, 3) and s.dtype == np.float64
+    assert np.isfinite(s).all() and np.abs(s).max() <= 1.0 + 1e-12
+    assert np.abs(s.mean(0)).max() < 1e-9
+    assert len(np.unique(s, axis=0)) == n
+
+
+def test_ground_plane_and_removal(rng):
+    pts = street_scan(rng)
+    plane = fit_ground_plane(pts)
+    assert abs(plane[0] / plane[2] + 0.02) < 0.005  # recovers the tilt
+    g = ground_mask(pts)
+    true_ground = np.arange(len(pts)) < 20000
+    assert g[true_ground].mean() > 0.98 and g[~true_ground].mean() < 0.1
+    assert ground_fraction(pts, pts[~g]) < 0.02
+
+
+def test_make_submap_valid_and_deterministic(rng):
+    pts = street_scan(rng)
+    a, b = make_submap(pts), make_submap(pts.copy())
+    assert_valid_submap(a)
+    assert np.array_equal(a, b)
+    assert_valid_submap(make_submap(pts, num_points=1000, remove_ground=False), 1000)
+
+
+def test_make_submap_bad_input(rng):
+    with pytest.raises(ValueError, match="empty"):
+        make_submap(np.zeros((0, 3)))
+    pts = street_scan(rng, 5000)
+    pts[3, 1] = np.nan
+    with pytest.raises(ValueError, match="1 points with NaN"):
+        make_submap(pts)
+    with pytest.raises(ValueError, match="fewer than num_points"):
+        make_submap(street_scan(rng, 3000))
+
+
+def test_readers_roundtrip(tmp_path, rng):
+    pts = rng.normal(0, 10, (500, 4)).astype(np.float32)
+    pts.tofile(tmp_path / "scan.bin")
+    assert np.allclose(read_points(tmp_path / "scan.bin"), pts)
+    np.save(tmp_path / "scan.npy", pts)
+    assert np.allclose(read_points(tmp_path / "scan.npy"), pts)
+    (tmp_path / "bad.bin").write_bytes(b"\0" * 18)
+    with pytest.raises(ValueError, match="bad.bin: 18 bytes is not a multiple of 16"):
+        read_points(tmp_path / "bad.bin")
+    with pytest.raises(ValueError, match="unknown scan format"):
+        read_points(tmp_path / "scan.npy").__class__ and read_points(_touch(tmp_path / "a.xyz"))
+
+
+def _touch(p):
+    p.touch()
+    return p
+
+
+def test_pcd_ply_las_readers(tmp_path, rng):
+    pypcd4 = pytest.importorskip("pypcd4")
+    plyfile = pytest.importorskip("plyfile")
+    laspy = pytest.importorskip("laspy")
+    pts = rng.normal(0, 5, (300, 4)).astype(np.float32)
+    for enc in ("ascii", "binary", "binary_compressed"):
+        pc = pypcd4.PointCloud.from_xyzi_points(pts)
+        path = tmp_path / f"s_{enc}.pcd"
+        getattr(pc, "save")(str(path), encoding=getattr(pypcd4.Encoding, enc.upper()))
+        assert np.allclose(read_points(path), pts, atol=1e-4)
+    v = np.array([tuple(r) for r in pts], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"),
+                                                  ("intensity", "f4")])
+    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex")]).write(str(tmp_path / "s.ply"))
+    assert np.allclose(read_points(tmp_path / "s.ply"), pts)
+    las = laspy.create(point_format=0, file_version="1.2")
+    las.header.scales = [0.001] * 3
+    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+    las.write(str(tmp_path / "s.las"))
+    assert np.allclose(read_points(tmp_path / "s.las")[:, :3], pts[:, :3], atol=1e-3)
+    (tmp_path / "junk.pcd").write_text("not a pcd")
+    with pytest.raises(ValueError, match="junk.pcd"):
+        read_points(tmp_path / "junk.pcd")
+
+
+def test_pose_readers(tmp_path):
+    rows = np.tile(np.r_[np.eye(3), [[1.0, 2.0, 3.0]]].T.reshape(1, -1), (3, 1))
+    np.savetxt(tmp_path / "poses.txt", rows)
+    P = read_kitti_poses(tmp_path / "poses.txt")
+    assert P.shape == (3, 4, 4) and np.allclose(P[0, :3, 3], [1, 2, 3])
+    (tmp_path / "p.csv").write_text("timestamp,x,y,yaw\n0,1,2,0\n1,3,4,1.5707963\n")
+    t, P = read_pose_csv(tmp_path / "p.csv")
+    assert np.allclose(P[1, :2, 3], [3, 4]) and np.allclose(P[1, 0, 1], -1, atol=1e-6)
+    (tmp_path / "q.csv").write_text("timestamp,x\n0,1\n")
+    with pytest.raises(ValueError, match=r"q.csv: missing column\(s\) \['y'\]"):
+        read_pose_csv(tmp_path / "q.csv")
+
+
+@needs_real
+@pytest.mark.shared_data
+def test_real_scans_to_valid_submaps():
+    files = [REAL / "kitti00" / "000000.bin", REAL / "kitti_revisit" / "000720.bin",
+             REAL / "single_scans" / "nuscenes_lidar_top.pcd.bin",
+             REAL / "single_scans" / "kitti_000008_fov.bin"]
+    if pytest.importorskip("pypcd4"):
+        files.append(REAL / "velodyne_pair" / "fastgicp_251370668.pcd")
+    for f in files:
+        pts = read_points(f)[:, :3]
+        g = ground_mask(pts)
+        assert 0.1 < g.mean() < 0.8, f
+        assert ground_fraction(pts, pts[~g]) < 0.06, f  # measured 0.1-4.9 % on these scans
+        assert_valid_submap(make_submap(pts))
+    t, poses = read_pose_csv(REAL / "kitti00" / "poses_subset.csv")
+    assert poses.shape == (2239, 4, 4) and np.allclose(poses[0, :3, :3], np.eye(3), atol=1e-6)
