@@ -248,3 +248,20 @@ def test_evaluate_model_end_to_end(tmp_path):
     assert "MinkUNeXt baseline (paper)" in md and "97.5 / 99.3" in md
     files = write_results(results, tmp_path / "out")
     assert files["plot"].read_bytes()[:4] == b"\x89PNG"
+
+
+def test_descriptor_index_exact_and_ivfpq(tmp_path, rng):
+    from minkunext.evaluation.index import DescriptorIndex
+    db = rng.normal(0, 1, (3000, 32)).astype(np.float32)
+    q = db[:50] + 0.01
+    flat = DescriptorIndex(32).add(db)
+    _, idx = flat.search(q, 5)
+    assert np.array_equal(idx, brute_force_search(db, q, 5))
+    ivf = DescriptorIndex(32, "ivfpq", nlist=16, m=8, nbits=6, nprobe=16).add(db)
+    _, approx = ivf.search(q, 5)
+    assert np.mean(approx[:, 0] == np.arange(50)) > 0.8
+    ivf.save(tmp_path / "i.faiss")
+    again = DescriptorIndex.load(tmp_path / "i.faiss")
+    assert len(again) == 3000 and again.kind == "ivfpq"
+    with pytest.raises(ValueError, match="m: 5 does not divide"):
+        DescriptorIndex(32, "ivfpq", m=5)
