@@ -25,7 +25,7 @@ def make_data(n: int, dim: int, queries: int, seed: int = 0):
     db = centres[rng.integers(0, len(centres), n)] + 0.3 * rng.normal(0, 1, (n, dim)).astype(
         np.float32)
     pick = rng.choice(n, queries, replace=False)
-    q = db[pick] + 0.1 * rng.normal(0, 1, (queries, dim)).astype(np.float32)
+    q = db[pick] + 0.25 * rng.normal(0, 1, (queries, dim)).astype(np.float32)
     return db, q
 
 

@@ -90,6 +90,98 @@ def _cmd_tuples(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from .data.synth.generate import generate_town
+    overrides = {"sensor": args.sensor} if args.sensor else {}
+    if args.runs:
+        overrides["runs"] = args.runs
+    st = generate_town(args.out, args.preset, seed=args.seed, **overrides)
+    _print_synth_stats(st)
+    print(f"area definition: {args.out}/{st['area'].folder}/area.json")
+    return 0
+
+
+def _print_synth_stats(st: dict) -> None:
+    print(f"simulated {st['scans']} scans ({st['rays'] / 1e6:.1f} M rays) in {st['sim_s']:.1f} s "
+          f"= {st['scans_per_s']:.1f} scans/s, {st['rays_per_s'] / 1e6:.2f} M rays/s; "
+          f"preprocessing {st['prep_s']:.1f} s; {st['test_submaps']} test + "
+          f"{st['train_submaps']} training submaps")
+
+
+def _cmd_prepare(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from .data.readers import read_kitti_poses, read_pose_csv
+    from .data.submaps import KITTI_CAM_TO_ZUP, KITTI_VELO_TO_CAM, SubmapOptions, build_submaps
+    scans = sorted(p for p in Path(args.scans).iterdir()
+                   if p.suffix.lower() in (".bin", ".pcd", ".ply", ".las", ".laz", ".npy"))
+    if not scans:
+        raise FileNotFoundError(f"{args.scans}: no scan files (.bin .pcd .ply .las .laz .npy)")
+    if args.poses.endswith(".csv"):
+        times, poses = read_pose_csv(args.poses)
+    else:
+        poses = read_kitti_poses(args.poses)
+        times = np.arange(len(poses))
+    if args.frames_from_names:  # keep the poses of the scans present (KITTI: names = frames)
+        idx = [int(p.stem.split(".")[0]) for p in scans]
+        if max(idx) >= len(poses):
+            raise ValueError(f"{args.poses}: {len(poses)} poses but scan {max(idx)} exists")
+        poses, times = poses[idx], np.asarray(times)[idx]
+    calib = (KITTI_VELO_TO_CAM, KITTI_CAM_TO_ZUP) if args.kitti else (None, None)
+    opts = SubmapOptions(length=args.length, spacing=args.spacing, crop=args.crop)
+    loc = build_submaps(scans, poses, args.out, args.run, timestamps=[
+        str(int(round(t * 1e6))) for t in times], options=opts, sensor_to_world=calib[0],
+        world_fix=calib[1], csv_name=args.csv, subdir=args.subdir, skip_bad=args.skip_bad)
+    print(f"{len(loc)} submaps -> {Path(args.out) / args.run / args.subdir}, "
+          f"{Path(args.out) / args.run / args.csv}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    import torch
+
+    from .data.synth.difficulty import difficulty_report
+    from .data.synth.generate import find_area, generate_town
+    from .evaluation.benchmark import evaluate_area
+    from .evaluation.report import results_markdown, write_results
+    from .models import create_model
+    out = Path(args.out)
+    marker = out / "synth" / "generated.json"
+    if marker.is_file() and json.loads(marker.read_text()).get("preset") == args.preset:
+        area = find_area(out)
+        print(f"using the town already generated in {out} (delete it to regenerate)")
+    else:
+        print(f"generating the '{args.preset}' synthetic town in {out} ...")
+        st = generate_town(out, args.preset)
+        _print_synth_stats(st)
+        area = st["area"]
+        marker.write_text(json.dumps({"preset": args.preset}))
+    diff = difficulty_report(out, area)
+    print(f"difficulty: a coarse occupancy-grid descriptor gets AR@1 {diff['occupancy_ar@1']:.1f} %; "
+          f"overlap of same-place submaps {diff['same_place_overlap']:.2f} vs 50 m apart "
+          f"{diff['far_overlap']:.2f}")
+    torch.manual_seed(0)
+    model = create_model(args.model)
+    print(f"embedding every submap with {args.model} "
+          f"({sum(p.numel() for p in model.parameters()):,} parameters) - UNTRAINED weights: "
+          "there is no training code yet, so expect numbers near what geometry alone gives")
+    t0 = time.perf_counter()
+    res = evaluate_area(model, out, area, batch_size=16)
+    print(f"embedded {res['num_submaps']} submaps in {time.perf_counter() - t0:.1f} s")
+    results = {area.name: res}
+    print(results_markdown(results, label=f"{args.model} (untrained)", published=False))
+    files = write_results(results, out / "results", label=f"{args.model} (untrained)",
+                          published=False)
+    print("wrote " + ", ".join(str(p) for p in files.values()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -121,6 +213,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--pickle", help="also export PointNetVLAD's dict-of-dicts pickle here")
     p.set_defaults(func=_cmd_tuples)
+    p = sub.add_parser("synth", help="generate a synthetic multi-run town benchmark")
+    p.add_argument("--out", required=True)
+    p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"])
+    p.add_argument("--sensor", choices=["spinning", "pushbroom"])
+    p.add_argument("--runs", type=int)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd_synth)
+    p = sub.add_parser("prepare", help="raw scans + poses -> benchmark submaps of one run")
+    p.add_argument("--scans", required=True, help="folder of scans (sorted by name)")
+    p.add_argument("--poses", required=True, help="KITTI pose file or pose CSV")
+    p.add_argument("--out", required=True, help="area folder to write the run into")
+    p.add_argument("--run", required=True, help="run folder name")
+    p.add_argument("--length", type=float, default=20.0)
+    p.add_argument("--spacing", type=float, default=10.0)
+    p.add_argument("--crop", type=float, default=25.0)
+    p.add_argument("--subdir", default="pointcloud_20m")
+    p.add_argument("--csv", default="pointcloud_locations_20m.csv")
+    p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")
+    p.add_argument("--frames-from-names", action="store_true",
+                   help="scan file names are frame numbers into the pose list")
+    p.add_argument("--skip-bad", action="store_true")
+    p.set_defaults(func=_cmd_prepare)
+    p = sub.add_parser("demo", help="the main job: synthetic town -> eval sets -> recall table")
+    p.add_argument("--out", default="minkunext-demo")
+    p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"])
+    p.add_argument("--model", default="minkunext")
+    p.set_defaults(func=_cmd_demo)
     return ap
 
 

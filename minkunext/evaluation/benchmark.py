@@ -62,8 +62,9 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
         db_sets, q_sets = _drop_entries(db_sets, q_sets, bad)
     desc = embed_clouds(model, clouds, quantization_size, batch_size, device, progress=progress)
     row = {p: i for i, p in enumerate(good)}
-    db_desc = [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(len(d), -1) for d in db_sets]
-    q_desc = [desc[[row[q[k]["query"]] for k in sorted(q)]].reshape(len(q), -1) for q in q_sets]
+    dim = desc.shape[1]
+    db_desc = [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(len(d), dim) for d in db_sets]
+    q_desc = [desc[[row[q[k]["query"]] for k in sorted(q)]].reshape(len(q), dim) for q in q_sets]
     result = evaluate_descriptors(db_sets, q_sets, db_desc, q_desc)
     result["area"] = area.name
     result["skipped"] = skipped

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Dict
 
 from ..data.safe_pickle import atomic_write_bytes
 
@@ -27,19 +27,21 @@ PUBLISHED = {  # AR@1 / AR@1% from the paper (REFERENCE.md)
 
 def results_markdown(results: Dict[str, dict], label: str = "ours",
                      published: bool = True) -> str:
-    """A Markdown table AR@1 / AR@1% per area and the mean; the paper's rows below ours."""
-    cols = [(k, h) for k, h in COLUMNS if k in results] if published is False else [
-        (k, h) for k, h in COLUMNS if k in results or k == "mean"]
-    lines = ["| | " + " | ".join(h for _, h in cols) + " |",
+    """A Markdown table AR@1 / AR@1% per area and the mean, in the paper's column order; the
+    paper's rows below ours when a benchmark area is among the results."""
+    names = dict(COLUMNS)
+    known = [k for k, _ in COLUMNS if k in results]
+    cols = [k for k in known if k != "mean"] + [k for k in results if k not in names]
+    if "mean" in results:
+        cols.append("mean")
+    lines = ["| | " + " | ".join(names.get(k, k) for k in cols) + " |",
              "| --- |" + " --- |" * len(cols)]
-
-    def cell(r: Optional[dict]) -> str:
-        return "-" if r is None else f"{r['ar@1']:.1f} / {r['ar@1%']:.1f}"
-    lines.append(f"| {label} | " + " | ".join(cell(results.get(k)) for k, _ in cols) + " |")
-    if published:
+    lines.append(f"| {label} | " + " | ".join(
+        f"{results[k]['ar@1']:.1f} / {results[k]['ar@1%']:.1f}" for k in cols) + " |")
+    if published and any(k in names and k != "mean" for k in results):
         for name, row in PUBLISHED.items():
             lines.append(f"| {name} (paper) | " + " | ".join(
-                f"{row[k][0]:.1f} / {row[k][1]:.1f}" if k in row else "-" for k, _ in cols) + " |")
+                f"{row[k][0]:.1f} / {row[k][1]:.1f}" if k in row else "-" for k in cols) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -66,9 +66,13 @@ AREAS: Dict[str, Area] = {
 
 
 def get_area(area) -> Area:
-    """An Area by name (or the Area itself)."""
+    """An Area by name, by the path of its JSON definition, or the Area itself."""
     if isinstance(area, Area):
         return area
+    if isinstance(area, str) and area.endswith(".json"):
+        from ..synth.generate import load_area
+        return load_area(area)
     if area not in AREAS:
-        raise ValueError(f"area: unknown {area!r}, expected one of {sorted(AREAS)} or an Area")
+        raise ValueError(f"area: unknown {area!r}, expected one of {sorted(AREAS)}, an area.json "
+                         "or an Area")
     return AREAS[area]

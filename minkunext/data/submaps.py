@@ -1,0 +1,158 @@
+"""Submap builder: accumulate scans along a trajectory into local submaps every ``spacing`` metres
+of travel, turn each into a benchmark-style submap and write the benchmark layout (run folder,
+``.bin`` per submap, location CSV), resumably and atomically."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, List, Optional, Sequence, Union
+
+import numpy as np
+
+from .pnv.layout import Locations, PathLike, read_locations, write_locations, write_submap
+from .preprocess import make_submap
+from .readers import read_points
+
+log = logging.getLogger(__name__)
+
+# KITTI poses are of the left camera (x right, y down, z forward); a Velodyne point (x forward,
+# y left, z up) is, up to the small calibration offsets, cam = (-y, -z, x). World z-up = (x, z, -y).
+KITTI_VELO_TO_CAM = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], float)
+KITTI_CAM_TO_ZUP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]], float)
+
+ScanSource = Union[PathLike, Callable[[], np.ndarray]]
+
+
+@dataclass
+class SubmapOptions:
+    length: float = 20.0  # metres of trajectory accumulated into one submap
+    spacing: float = 10.0  # metres of travel between submap centres
+    crop: float = 25.0  # keep points within this XY half-size of the submap centre
+    num_points: int = 4096
+    remove_ground: bool = True
+    min_scan_points: int = 100
+
+
+def trajectory_distance(positions: np.ndarray) -> np.ndarray:
+    """Cumulative distance travelled at every pose [N]."""
+    steps = np.linalg.norm(np.diff(positions[:, :2], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def submap_centres(distance: np.ndarray, length: float, spacing: float) -> np.ndarray:
+    """Distances along the trajectory at which submaps are centred."""
+    total = float(distance[-1]) if len(distance) else 0.0
+    if total < length:
+        raise ValueError(f"poses: trajectory of {total:.1f} m is shorter than one submap "
+                         f"({length} m)")
+    return np.arange(length / 2, total - length / 2 + 1e-9, spacing)
+
+
+def _load_scan(src: ScanSource) -> np.ndarray:
+    pts = src() if callable(src) else read_points(src)
+    return np.asarray(pts, dtype=np.float64)
+
+
+def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: PathLike,
+                  run_dir: str, timestamps: Optional[Sequence] = None,
+                  options: SubmapOptions = SubmapOptions(), sensor_to_world: Optional[np.ndarray] = None,
+                  world_fix: Optional[np.ndarray] = None, csv_name: str = "pointcloud_locations.csv",
+                  subdir: str = "pointcloud_submaps", skip_bad: bool = False,
+                  progress: bool = True, reported_positions: Optional[np.ndarray] = None,
+                  prevoxel: Optional[float] = None) -> Locations:
+    """Write submaps of one run to ``out_root/run_dir/subdir`` and its CSV; returns the locations.
+
+    ``poses`` [N, 4, 4] map scan i to the world; ``sensor_to_world`` (pose-frame calibration,
+    e.g. :data:`KITTI_VELO_TO_CAM`) is applied first and ``world_fix`` (e.g.
+    :data:`KITTI_CAM_TO_ZUP`) after, so that the world is z-up. Existing submaps are kept.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses: expected [N, 4, 4], got {poses.shape}")
+    if len(poses) != len(scans):
+        raise ValueError(f"poses: {len(poses)} poses for {len(scans)} scans")
+    if timestamps is not None and len(timestamps) != len(scans):
+        raise ValueError(f"timestamps: {len(timestamps)} for {len(scans)} scans")
+    calib = np.eye(4) if sensor_to_world is None else np.asarray(sensor_to_world, float)
+    fix = np.eye(4) if world_fix is None else np.asarray(world_fix, float)
+    world = fix[None] @ poses @ calib[None]
+    pos = world[:, :3, 3]
+    if reported_positions is not None and len(reported_positions) != len(scans):
+        raise ValueError(f"reported_positions: {len(reported_positions)} for {len(scans)} scans")
+    report = pos if reported_positions is None else np.asarray(reported_positions, float)
+    dist = trajectory_distance(pos)
+    centres = submap_centres(dist, options.length, options.spacing)
+    stamps = [str(t) for t in (timestamps if timestamps is not None else range(len(scans)))]
+    out_dir = Path(out_root) / run_dir
+    csv_path = out_dir / csv_name
+    done = {}
+    if csv_path.is_file():
+        old = read_locations(csv_path)
+        done = {t: (n, e) for t, n, e in zip(old.timestamps, old.northing, old.easting)}
+    cache: dict = {}
+    rows: List[tuple] = []
+    it = centres
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(centres, desc=f"submaps {run_dir}", unit="submap")
+    for c in it:
+        members = np.nonzero(np.abs(dist - c) <= options.length / 2)[0]
+        if len(members) == 0:
+            log.warning("no scan within %.1f m of the submap centre at %.1f m", options.length / 2, c)
+            continue
+        mid = int(members[np.argmin(np.abs(dist[members] - c))])
+        stamp = stamps[mid]
+        target = out_dir / subdir / f"{stamp}.bin"
+        centre = pos[mid]
+        if target.is_file() and stamp in done:
+            rows.append((stamp, done[stamp][0], done[stamp][1]))
+            continue
+        clouds = []
+        for i in members:
+            if i not in cache:
+                cache[i] = _checked_scan(scans[i], i, options, skip_bad)
+            pts = cache[i]
+            if pts is None:
+                continue
+            xyz = pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3]
+            keep = np.all(np.abs(xyz[:, :2] - centre[:2]) <= options.crop, axis=1)
+            clouds.append(xyz[keep] - centre)
+        for i in [k for k in cache if k < members[0]]:
+            del cache[i]  # scans behind the window are not needed again
+        cloud = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+        if prevoxel and len(cloud):
+            _, first = np.unique(np.floor(cloud / prevoxel).astype(np.int64), axis=0,
+                                 return_index=True)
+            cloud = cloud[np.sort(first)]
+        try:
+            sub = make_submap(cloud, options.num_points, options.remove_ground)
+        except ValueError as e:
+            if not skip_bad:
+                raise ValueError(f"submap at {c:.1f} m (scan {stamp}): {e}") from None
+            log.warning("skipping submap at %.1f m (scan %s): %s", c, stamp, e)
+            continue
+        write_submap(target, sub)
+        rows.append((stamp, float(report[mid, 1]), float(report[mid, 0])))  # northing y, easting x
+    loc = Locations([r[0] for r in rows], np.array([r[1] for r in rows]),
+                    np.array([r[2] for r in rows]))
+    write_locations(csv_path, loc)
+    return loc
+
+
+def _checked_scan(src: ScanSource, i: int, options: SubmapOptions, skip_bad: bool):
+    name = src if not callable(src) else f"scan {i}"
+    try:
+        pts = _load_scan(src)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ValueError(f"{name}: expected points [N, 3+], got {pts.shape}")
+        if len(pts) < options.min_scan_points:
+            raise ValueError(f"{name}: {len(pts)} points (empty or nearly empty scan)")
+        if not np.isfinite(pts[:, :3]).all():
+            raise ValueError(f"{name}: contains NaN or Inf")
+        return pts
+    except (ValueError, FileNotFoundError) as e:
+        if not skip_bad:
+            raise
+        log.warning("skipping %s", e)
+        return None

@@ -1,0 +1,158 @@
+"""``minkunext synth``: simulate LiDAR runs through a procedural town and write them, through the
+same submap builder as real data, as a benchmark of PointNetVLAD's layout (area ``synth``)."""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Dict, Optional, Union
+
+import numpy as np
+
+from ..pnv.areas import Area
+from ..pnv.layout import PathLike
+from ..safe_pickle import atomic_write_bytes
+from ..submaps import SubmapOptions, build_submaps
+from .lidar import PushBroomLidar, RayCaster, SpinningLidar, objects_to_triangles, scan, sensor_offset
+from .routes import drive, gps_noise, serpentine_loop
+from .town import make_town, moving_objects, run_objects
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    blocks: int = 2
+    runs: int = 5
+    sensor: str = "spinning"  # or "pushbroom"
+    beams: int = 32
+    azimuths: int = 720
+    scan_spacing: float = 2.0  # metres between kept scans (push-broom: between scan lines)
+    test_spacing: float = 20.0
+    train_spacing: float = 10.0
+    length: float = 20.0
+    crop: float = 25.0
+    change: float = 1.0  # how much the scene changes between runs (0 = identical)
+    moving: int = 12
+    seed: int = 0
+
+
+PRESETS: Dict[str, SynthConfig] = {
+    "tiny": SynthConfig(blocks=1, runs=3, beams=16, azimuths=1024, scan_spacing=2.0,
+                        test_spacing=20.0, train_spacing=20.0, moving=4),
+    "demo": SynthConfig(blocks=2, runs=5, beams=32, azimuths=720, scan_spacing=2.5),
+    "full": SynthConfig(blocks=6, runs=20, beams=64, azimuths=1800, scan_spacing=1.0),
+}
+
+TEST_DIR, TEST_CSV = "pointcloud_20m", "pointcloud_locations_20m.csv"
+TRAIN_DIR, TRAIN_CSV = "pointcloud_20m_10overlap", "pointcloud_locations_20m_10overlap.csv"
+
+
+def synth_area(cfg: SynthConfig, folder: str = "synth") -> Area:
+    """The area definition of a generated town (test rectangles around alternate blocks)."""
+    town = make_town(cfg.seed, cfg.blocks)
+    pitch = town.block + town.road
+    centres = [((j + 0.5) * pitch, (i + 0.5) * pitch) for i in range(cfg.blocks)
+               for j in range(cfg.blocks) if (i + j) % 2 == 0]
+    return Area(name=folder, folder=folder, test_runs=None, test_dir=TEST_DIR, test_csv=TEST_CSV,
+                train_dir=TRAIN_DIR, train_csv=TRAIN_CSV, test_centres=tuple(centres),
+                test_half_size=0.5 * pitch + 1.0)
+
+
+def area_to_json(area: Area) -> bytes:
+    return json.dumps(asdict(area), indent=1).encode()
+
+
+def load_area(path: PathLike) -> Area:
+    """An Area from its JSON file (as written next to a generated town)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: area file not found")
+    try:
+        d = json.loads(path.read_text())
+        d["test_runs"] = tuple(d["test_runs"]) if d.get("test_runs") else None
+        d["test_centres"] = tuple(tuple(c) for c in d.get("test_centres", ()))
+        return Area(**d)
+    except (ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: not an area definition ({e})") from None
+
+
+def _sensor(cfg: SynthConfig):
+    if cfg.sensor == "spinning":
+        return SpinningLidar(beams=cfg.beams, azimuths=cfg.azimuths)
+    if cfg.sensor == "pushbroom":
+        return PushBroomLidar()
+    raise ValueError(f"sensor: unknown {cfg.sensor!r}, expected 'spinning' or 'pushbroom'")
+
+
+def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
+                  progress: bool = True, **overrides) -> dict:
+    """Simulate every run and write the benchmark layout under ``out_root/synth``. Resumable:
+    submaps already written are kept. Returns timings and counts."""
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"preset: unknown {preset!r}, expected one of {sorted(PRESETS)}")
+        cfg = PRESETS[preset]
+    else:
+        cfg = preset
+    cfg = replace(cfg, **overrides)
+    area = synth_area(cfg)
+    root = Path(out_root)
+    base = root / area.folder
+    base.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(base / "area.json", area_to_json(area))
+    atomic_write_bytes(base / "synth_config.json", json.dumps(asdict(cfg), indent=1).encode())
+    town = make_town(cfg.seed, cfg.blocks)
+    route = serpentine_loop(town)
+    sensor = _sensor(cfg)
+    pitch = town.block + town.road
+    extent = (-pitch, -pitch, town.size + pitch, town.size + pitch)
+    stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
+             "train_submaps": 0}
+    for r in range(cfg.runs):
+        rng = np.random.default_rng([cfg.seed, r])
+        run = f"run_{r:02d}"
+        t0 = time.perf_counter()
+        caster = RayCaster(objects_to_triangles(run_objects(town, r, cfg.seed, cfg.change),
+                                                extent, seed=cfg.seed + r))
+        lane = float(rng.choice([1.8, 1.8, 5.0]) + rng.uniform(-0.4, 0.4))
+        poses, times = drive(route, cfg.scan_spacing, lane=lane, reverse=bool(r % 2),
+                             start=float(rng.uniform(0, 2 * cfg.train_spacing)))
+        scans = []
+        for pose, t in zip(poses, times):
+            moving = moving_objects(town, r, float(t), cfg.seed, cfg.moving)
+            scans.append(scan(sensor, caster, pose, moving, rng))
+        stats["rays"] += len(poses) * len(sensor.directions())
+        stats["scans"] += len(poses)
+        t1 = time.perf_counter()
+        stats["sim_s"] += t1 - t0
+        reported = poses[:, :3, 3].copy()
+        reported[:, :2] += gps_noise(len(poses), rng)
+        stamps = [1_600_000_000_000_000 + r * 10_000_000_000 + int(t * 1e6) for t in times]
+        calib = sensor_offset(sensor)
+        for subdir, csv_name, spacing, key in ((TEST_DIR, TEST_CSV, cfg.test_spacing, "test"),
+                                               (TRAIN_DIR, TRAIN_CSV, cfg.train_spacing, "train")):
+            opts = SubmapOptions(length=cfg.length, spacing=spacing, crop=cfg.crop,
+                                 min_scan_points=10)
+            loc = build_submaps([_const(s) for s in scans], poses, root / area.folder, run,
+                                timestamps=stamps, options=opts, sensor_to_world=calib,
+                                csv_name=csv_name, subdir=subdir, skip_bad=True,
+                                progress=progress, reported_positions=reported,
+                                prevoxel=0.05)
+            stats[f"{key}_submaps"] += len(loc)
+        stats["prep_s"] += time.perf_counter() - t1
+    stats["rays_per_s"] = stats["rays"] / max(stats["sim_s"], 1e-9)
+    stats["scans_per_s"] = stats["scans"] / max(stats["sim_s"], 1e-9)
+    stats["area"] = area
+    return stats
+
+
+def _const(points: np.ndarray):
+    return lambda: points
+
+
+def find_area(root: PathLike, folder: str = "synth") -> Optional[Area]:
+    path = Path(root) / folder / "area.json"
+    return load_area(path) if path.is_file() else None
