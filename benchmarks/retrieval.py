@@ -1,7 +1,7 @@
 """Retrieval over a large map of 512-d descriptors: FAISS exact search vs sklearn's KDTree (what
 the authors' evaluation uses), and the IVF-PQ index's recall@1 loss against exact search.
 
-Descriptors are a seeded Gaussian mixture (places = clusters), queries are perturbed members.
+Descriptors are seeded random walks (places along routes), queries are perturbed map entries.
 Run: python benchmarks/retrieval.py [--n 1000000] [--queries 100] [--skip-kdtree]
 """
 from __future__ import annotations
@@ -19,14 +19,27 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import machine_line  # noqa: E402
 
 
-def make_data(n: int, dim: int, queries: int, seed: int = 0):
+def make_clustered(n: int, dim: int, queries: int, seed: int = 0):
+    """Places as well-separated clusters in all 512 dimensions; queries are perturbed members."""
     rng = np.random.default_rng(seed)
     centres = rng.normal(0, 1, (max(n // 100, 1), dim)).astype(np.float32)
     db = centres[rng.integers(0, len(centres), n)] + 0.3 * rng.normal(0, 1, (n, dim)).astype(
         np.float32)
     pick = rng.choice(n, queries, replace=False)
-    q = db[pick] + 0.25 * rng.normal(0, 1, (queries, dim)).astype(np.float32)
+    q = db[pick] + 0.1 * rng.normal(0, 1, (queries, dim)).astype(np.float32)
     return db, q
+
+
+def make_routes(n: int, dim: int, queries: int, seed: int = 0, route: int = 1000):
+    """Maps as places along routes: each route a random walk in descriptor space (neighbouring
+    submaps have close descriptors); queries are revisits: a map entry plus noise of one step."""
+    rng = np.random.default_rng(seed)
+    starts = rng.normal(0, 1, (max(n // route, 1), 1, dim)).astype(np.float32)
+    steps = rng.normal(0, 0.05, (len(starts), route, dim)).astype(np.float32)
+    db = (starts + np.cumsum(steps, axis=1)).reshape(-1, dim)[:n]
+    pick = rng.choice(len(db), queries, replace=False)
+    q = db[pick] + 0.05 * rng.normal(0, 1, (queries, dim)).astype(np.float32)
+    return np.ascontiguousarray(db), q
 
 
 def main() -> None:
@@ -37,14 +50,18 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=25)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-kdtree", action="store_true")
+    ap.add_argument("--data", choices=["routes", "clustered"], default="routes",
+                    help="routes: low intrinsic dimension (KDTree-friendly); clustered: spread "
+                         "over all dimensions")
     args = ap.parse_args()
     import faiss
     faiss.omp_set_num_threads(args.threads)
     torch.set_num_threads(args.threads)
     print(machine_line())
     t0 = time.perf_counter()
-    db, q = make_data(args.n, args.dim, args.queries)
-    print(f"{args.n:,} x {args.dim} descriptors ({db.nbytes / 2**20:.0f} MB), {args.queries} "
+    db, q = (make_routes if args.data == "routes" else make_clustered)(args.n, args.dim,
+                                                                        args.queries)
+    print(f"{args.data} data: {args.n:,} x {args.dim} descriptors ({db.nbytes / 2**20:.0f} MB), {args.queries} "
           f"queries, k={args.k} (data made in {time.perf_counter() - t0:.1f} s)")
     t0 = time.perf_counter()
     flat = DescriptorIndex(args.dim).add(db)

@@ -265,3 +265,27 @@ def test_descriptor_index_exact_and_ivfpq(tmp_path, rng):
     assert len(again) == 3000 and again.kind == "ivfpq"
     with pytest.raises(ValueError, match="m: 5 does not divide"):
         DescriptorIndex(32, "ivfpq", m=5)
+
+
+def test_minkloc_export_is_readable_as_their_class(tmp_path):
+    import sys
+    import types
+    from minkunext.data.pnv.tuples import export_minkloc_pickle
+    ts = TrainingSet.from_lists(["a/1.bin", "a/2.bin"], ["1", "2"], [[0.0, 0.0], [1.0, 0.0]],
+                                [np.array([1]), np.array([0])], [np.array([0, 1])] * 2)
+    export_minkloc_pickle(ts, tmp_path / "ml.pickle")
+    # as the released code would see it: its own datasets.base_datasets.TrainingTuple
+    pkg, mod = types.ModuleType("datasets"), types.ModuleType("datasets.base_datasets")
+
+    class TheirTuple:
+        pass
+    mod.TrainingTuple = TheirTuple
+    sys.modules["datasets"], sys.modules["datasets.base_datasets"] = pkg, mod
+    try:
+        recs = pickle.loads((tmp_path / "ml.pickle").read_bytes())
+    finally:
+        del sys.modules["datasets"], sys.modules["datasets.base_datasets"]
+    assert isinstance(recs[0], TheirTuple) and recs[1].rel_scan_filepath == "a/2.bin"
+    assert recs[0].positives.tolist() == [1] and recs[0].timestamp == 1
+    back = import_training_pickle(tmp_path / "ml.pickle")
+    assert back.paths == ts.paths and np.array_equal(back.nn_indices, ts.nn_indices)

@@ -3,6 +3,7 @@ in a safe format of our own (npz without pickled objects), and import / export o
 pickle formats through the restricted unpickler."""
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Sequence, Union
@@ -146,6 +147,36 @@ def export_pointnetvlad_pickle(ts: TrainingSet, path: PathLike) -> None:
     dump(out, path)
 
 
+class _MinkLocPickler(pickle._Pickler):
+    """Writes our TrainingTuple records as MinkLoc's ``datasets.base_datasets.TrainingTuple``."""
+
+    def save_global(self, obj, name=None):
+        if obj is TrainingTuple:
+            self.save("datasets.base_datasets")
+            self.save("TrainingTuple")
+            self.write(pickle.STACK_GLOBAL)
+            self.memoize(obj)
+            return
+        super().save_global(obj, name)
+
+
+def export_minkloc_pickle(ts: TrainingSet, path: PathLike) -> None:
+    """MinkLoc-style dict i -> TrainingTuple(id, timestamp, rel_scan_filepath, positives,
+    non_negatives, position), loadable by the released training code."""
+    import io
+    records = {}
+    for i in range(len(ts)):
+        try:
+            stamp = int(ts.timestamps[i])
+        except ValueError:
+            stamp = ts.timestamps[i]
+        records[i] = TrainingTuple(i, stamp, ts.paths[i], ts.positives(i).copy(),
+                                   ts.non_negatives(i).copy(), ts.positions[i].copy())
+    buf = io.BytesIO()
+    _MinkLocPickler(buf, protocol=4).dump(records)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def import_training_pickle(path: PathLike) -> TrainingSet:
     """Read a PointNetVLAD dict-of-dicts or MinkLoc-style TrainingTuple pickle (restricted)."""
     path = Path(path)
@@ -184,4 +215,5 @@ def import_training_pickle(path: PathLike) -> TrainingSet:
 
 
 __all__ = ["TrainingSet", "build_training_tuples", "area_training_tuples", "PROTOCOLS",
-           "export_pointnetvlad_pickle", "import_training_pickle", "concat_training_sets"]
+           "export_pointnetvlad_pickle", "export_minkloc_pickle", "import_training_pickle",
+           "concat_training_sets"]
