@@ -9,7 +9,7 @@ from minkunext.data.pnv.tuples import area_training_tuples  # noqa: E402
 from minkunext.data.synth.difficulty import difficulty_report, overlap_score  # noqa: E402
 from minkunext.data.synth.generate import generate_town, load_area  # noqa: E402
 from minkunext.data.synth.lidar import (Box, PushBroomLidar, RayCaster, SpinningLidar,  # noqa: E402
-                                        objects_to_triangles, ray_boxes, scan)
+                                        objects_to_triangles, scan)
 from minkunext.data.synth.town import make_town, run_objects  # noqa: E402
 
 
@@ -27,7 +27,6 @@ def test_ray_caster_hits_a_wall_at_the_right_distance():
     d = np.array([[1.0, 0, 0], [-1.0, 0, 0], [1.0, 1.0, 0] / np.sqrt(2)])
     t = caster.cast(o, d)
     assert abs(t[0] - 9.9) < 1e-4 and np.isinf(t[1]) and abs(t[2] - 9.9 * np.sqrt(2)) < 1e-3
-    assert np.allclose(ray_boxes(o, d, [wall])[[0, 2]], t[[0, 2]], atol=1e-4)
 
 
 def test_occlusion_and_sensor_frames():

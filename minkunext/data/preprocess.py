@@ -15,7 +15,7 @@ import numpy as np
 GROUND_CELL = 2.0
 
 
-def _pack(ij: np.ndarray) -> np.ndarray:
+def pack_cells(ij: np.ndarray) -> np.ndarray:
     """Non-negative integer grid indices [N, D] -> one int64 key per row."""
     ij = ij - ij.min(0)
     span = ij.max(0) + 1
@@ -28,7 +28,7 @@ def _pack(ij: np.ndarray) -> np.ndarray:
 def _column_minima(xyz: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Column index of every point, and the lowest point of each column."""
     ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
-    _, col = np.unique(_pack(ij), return_inverse=True)
+    _, col = np.unique(pack_cells(ij), return_inverse=True)
     col = col.reshape(-1)
     order = np.lexsort((xyz[:, 2], col))
     first = np.ones(len(order), bool)
@@ -91,7 +91,7 @@ def voxel_downsample_exact(xyz: np.ndarray, num_points: int, seed: int = 0) -> n
 
     def voxels(size: float):
         keys = np.floor((xyz - lo_xyz) / size).astype(np.int64)
-        _, inv, counts = np.unique(_pack(keys), return_inverse=True, return_counts=True)
+        _, inv, counts = np.unique(pack_cells(keys), return_inverse=True, return_counts=True)
         return inv.reshape(-1), counts
 
     lo, hi = 1e-4, float(np.ptp(xyz, axis=0).max()) + 1.0

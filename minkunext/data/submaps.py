@@ -11,7 +11,7 @@ from typing import Callable, List, Optional, Sequence, Union
 import numpy as np
 
 from .pnv.layout import Locations, PathLike, read_locations, write_locations, write_submap
-from .preprocess import make_submap
+from .preprocess import make_submap, pack_cells
 from .readers import read_points
 
 log = logging.getLogger(__name__)
@@ -60,7 +60,7 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
                   world_fix: Optional[np.ndarray] = None, csv_name: str = "pointcloud_locations.csv",
                   subdir: str = "pointcloud_submaps", skip_bad: bool = False,
                   progress: bool = True, reported_positions: Optional[np.ndarray] = None,
-                  prevoxel: Optional[float] = None) -> Locations:
+                  prevoxel: Optional[float] = None, memo: Optional[dict] = None) -> Locations:
     """Write submaps of one run to ``out_root/run_dir/subdir`` and its CSV; returns the locations.
 
     ``poses`` [N, 4, 4] map scan i to the world; ``sensor_to_world`` (pose-frame calibration,
@@ -122,11 +122,17 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
             del cache[i]  # scans behind the window are not needed again
         cloud = np.concatenate(clouds) if clouds else np.zeros((0, 3))
         if prevoxel and len(cloud):
-            _, first = np.unique(np.floor(cloud / prevoxel).astype(np.int64), axis=0,
+            _, first = np.unique(pack_cells(np.floor(cloud / prevoxel).astype(np.int64)),
                                  return_index=True)
             cloud = cloud[np.sort(first)]
+        key = (mid, round(float(c), 6))
         try:
-            sub = make_submap(cloud, options.num_points, options.remove_ground)
+            if memo is not None and key in memo:
+                sub = memo[key]
+            else:
+                sub = make_submap(cloud, options.num_points, options.remove_ground)
+                if memo is not None:
+                    memo[key] = sub
         except ValueError as e:
             if not skip_bad:
                 raise ValueError(f"submap at {c:.1f} m (scan {stamp}): {e}") from None

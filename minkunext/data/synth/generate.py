@@ -132,6 +132,7 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         reported[:, :2] += gps_noise(len(poses), rng)
         stamps = [1_600_000_000_000_000 + r * 10_000_000_000 + int(t * 1e6) for t in times]
         calib = sensor_offset(sensor)
+        memo: dict = {}
         for subdir, csv_name, spacing, key in ((TEST_DIR, TEST_CSV, cfg.test_spacing, "test"),
                                                (TRAIN_DIR, TRAIN_CSV, cfg.train_spacing, "train")):
             opts = SubmapOptions(length=cfg.length, spacing=spacing, crop=cfg.crop,
@@ -140,7 +141,7 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
                                 timestamps=stamps, options=opts, sensor_to_world=calib,
                                 csv_name=csv_name, subdir=subdir, skip_bad=True,
                                 progress=progress, reported_positions=reported,
-                                prevoxel=0.05)
+                                prevoxel=0.05, memo=memo)
             stats[f"{key}_submaps"] += len(loc)
         stats["prep_s"] += time.perf_counter() - t1
     stats["rays_per_s"] = stats["rays"] / max(stats["sim_s"], 1e-9)

@@ -1,6 +1,6 @@
 """Simulated LiDARs ray-cast against the town with occlusion: a spinning multi-beam sensor and a
 push-broom 2D scanner. Static geometry goes through Embree (``embreex``, the ``synth`` extra);
-the few moving boxes are intersected analytically."""
+the moving objects within range go into a small per-scan Embree scene."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -108,23 +108,6 @@ class RayCaster:
         return t
 
 
-def ray_boxes(origins: np.ndarray, directions: np.ndarray, boxes: Sequence[Box]) -> np.ndarray:
-    """Distance of each ray to the nearest axis-aligned box (slab test); inf where none."""
-    best = np.full(len(origins), np.inf)
-    if not boxes:
-        return best
-    inv = 1.0 / np.where(np.abs(directions) < 1e-12, 1e-12, directions)
-    for b in boxes:
-        lo = np.asarray(b.centre) - np.asarray(b.size) / 2
-        hi = np.asarray(b.centre) + np.asarray(b.size) / 2
-        t1, t2 = (lo - origins) * inv, (hi - origins) * inv
-        tmin = np.minimum(t1, t2).max(1)
-        tmax = np.maximum(t1, t2).min(1)
-        hit = (tmax >= np.maximum(tmin, 0)) & (tmin > 0)
-        best = np.where(hit & (tmin < best), tmin, best)
-    return best
-
-
 # ---------------------------------------------------------------- sensors
 
 
@@ -177,7 +160,11 @@ def scan(sensor, caster: RayCaster, pose: np.ndarray, moving: List[Box],
     R, t = pose[:3, :3], pose[:3, 3] + np.array([0, 0, sensor.height])
     d = d_local @ R.T
     o = np.broadcast_to(t, d.shape)
-    r = np.minimum(caster.cast(o, d), ray_boxes(o, d, moving))
+    r = caster.cast(o, d)
+    near = [b for b in moving if np.hypot(b.centre[0] - t[0], b.centre[1] - t[1])
+            < sensor.max_range + 5.0]
+    if near:  # the few moving objects in range: a small per-scan Embree scene
+        r = np.minimum(r, RayCaster(objects_to_triangles(near)).cast(o, d))
     keep = np.isfinite(r) & (r < sensor.max_range) & (rng.random(len(r)) >= sensor.dropout)
     r = r[keep] + rng.normal(0, sensor.range_noise, int(keep.sum()))
     return (d_local[keep] * r[:, None]).astype(np.float32)
