@@ -76,3 +76,11 @@ def test_demo_preset_is_hard_but_learnable(tmp_path):
     rep = difficulty_report(tmp_path, area)
     assert rep["occupancy_ar@1"] < 80.0  # a trivial descriptor is far from solving it
     assert rep["same_place_overlap"] > 2 * rep["far_overlap"]  # place identity is recoverable
+
+
+def test_pushbroom_town(tmp_path):
+    stats = generate_town(tmp_path, "tiny", progress=False, sensor="pushbroom", runs=2)
+    assert stats["test_submaps"] > 10
+    db, _ = build_evaluation_sets(tmp_path, stats["area"])
+    s = read_submap(tmp_path / db[0][0]["query"])
+    assert s.shape == (4096, 3) and np.abs(s.mean(0)).max() < 1e-9

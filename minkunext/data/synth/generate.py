@@ -29,7 +29,8 @@ class SynthConfig:
     sensor: str = "spinning"  # or "pushbroom"
     beams: int = 32
     azimuths: int = 720
-    scan_spacing: float = 2.0  # metres between kept scans (push-broom: between scan lines)
+    scan_spacing: float = 2.0  # metres between kept scans of the spinning sensor
+    line_spacing: float = 0.2  # metres between push-broom scan lines (50 Hz at 10 m/s)
     test_spacing: float = 20.0
     train_spacing: float = 10.0
     length: float = 20.0
@@ -118,7 +119,8 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         caster = RayCaster(objects_to_triangles(run_objects(town, r, cfg.seed, cfg.change),
                                                 extent, seed=cfg.seed + r))
         lane = float(rng.choice([1.8, 1.8, 5.0]) + rng.uniform(-0.4, 0.4))
-        poses, times = drive(route, cfg.scan_spacing, lane=lane, reverse=bool(r % 2),
+        spacing = cfg.line_spacing if cfg.sensor == "pushbroom" else cfg.scan_spacing
+        poses, times = drive(route, spacing, lane=lane, reverse=bool(r % 2),
                              start=float(rng.uniform(0, 2 * cfg.train_spacing)))
         scans = []
         for pose, t in zip(poses, times):

@@ -137,7 +137,7 @@ class PushBroomLidar:
     """A 2D scanner (LMS-151-like) sweeping a vertical plane across the motion: ``beams`` over
     ``fov`` degrees, tilted ``tilt`` degrees backwards; scans accumulate along the trajectory."""
 
-    beams: int = 271
+    beams: int = 541  # 0.5 degree steps, as the LMS-151
     fov: float = 270.0
     tilt: float = 10.0
     height: float = 2.0
