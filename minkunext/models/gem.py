@@ -21,8 +21,14 @@ class GeM(nn.Module):
             empty = (counts == 0).nonzero().flatten().tolist()
             raise ValueError(f"batch items {empty} have no cells: a descriptor of nothing is "
                              "undefined (drop empty clouds before embedding)")
-        pooled = global_avg_pool(x.replace(x.feats.clamp(min=self.eps).pow(self.p)))
-        return pooled.pow(1.0 / self.p)
+        if torch.is_grad_enabled() and (self.p.requires_grad or x.feats.requires_grad):
+            p = self.p
+            powered = x.feats.clamp(min=self.eps).pow(p)
+        else:  # inference: a Python exponent, in place (x^3 as two multiplications)
+            p = float(self.p)
+            base = x.feats.clamp(min=self.eps)
+            powered = base * base * base if p == 3.0 else base.pow_(p)
+        return global_avg_pool(x.replace(powered)).pow(1.0 / p)
 
     def extra_repr(self) -> str:
         return f"p={self.p.item():.4f}, eps={self.eps}"

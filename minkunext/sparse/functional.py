@@ -28,9 +28,16 @@ def _chunks(kmap: KernelMap, width: int):
 
 
 def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    out = feats.new_zeros(kmap.num_out, weight.shape[2])
-    for i, in_idx, out_idx, ident in _chunks(kmap, max(weight.shape[1], weight.shape[2])):
-        if ident:
+    width = max(weight.shape[1], weight.shape[2])
+    ident = [i for i, flag in enumerate(kmap.identity) if flag and kmap.counts[i]]
+    if ident:  # the centre of a submanifold conv covers every row: start from it, no zero fill
+        out = torch.mm(feats, weight[ident[0]])
+    else:
+        out = feats.new_zeros(kmap.num_out, weight.shape[2])
+    for i, in_idx, out_idx, is_ident in _chunks(kmap, width):
+        if ident and i == ident[0]:
+            continue
+        if is_ident:
             out.addmm_(feats, weight[i])
         else:
             out.index_add_(0, out_idx, torch.mm(feats.index_select(0, in_idx), weight[i]))

@@ -28,7 +28,13 @@ def quantize(points: ArrayLike, cell_size: float) -> Tuple[torch.Tensor, torch.T
     cells = torch.floor(p / torch.tensor(float(cell_size), dtype=torch.float32)).to(torch.long)
     if cells.shape[0] == 0:
         return cells, torch.zeros(0, dtype=torch.long)
-    uniq, inverse = torch.unique(cells, dim=0, return_inverse=True)
+    rel = cells - cells.min(0).values
+    span = rel.max(0).values + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
+        key = (rel[:, 0] * span[1] + rel[:, 1]) * span[2] + rel[:, 2]
+        uniq, inverse = torch.unique(key, return_inverse=True)
+    else:  # a huge extent: unique rows (slower)
+        uniq, inverse = torch.unique(cells, dim=0, return_inverse=True)
     n = cells.shape[0]
     first = torch.full((uniq.shape[0],), n, dtype=torch.long, device=cells.device)
     first.scatter_reduce_(0, inverse, torch.arange(n, device=cells.device), "amin")
