@@ -142,12 +142,33 @@ def memory_probe_cuda() -> dict:
             "ratio": peak / useful}
 
 
+def spconv_side_by_side(python: str, repeat: int, threads: int):
+    """spconv timings of the same layers from a subprocess, or None when spconv is absent."""
+    probe = subprocess.run([python, "-c", "import spconv.pytorch"], capture_output=True)
+    if probe.returncode != 0:
+        return None
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_spconv_side.py")
+    result = {}
+    for mode in ("fwd", "fb"):
+        run = subprocess.run([python, script, mode, str(repeat), str(threads)],
+                             capture_output=True, text=True)
+        if run.returncode != 0:
+            lines = (run.stderr or run.stdout).strip().splitlines()
+            result[f"_{mode}_error"] = f"exit {run.returncode}: " + (lines[-1] if lines else "")
+            continue
+        for name, v in json.loads(run.stdout.strip().splitlines()[-1]).items():
+            result.setdefault(name, {}).update(v)
+    return result
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--spconv-python", default=sys.executable,
+                    help="interpreter with spconv installed, for the side-by-side run")
     ap.add_argument("--memory-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -182,11 +203,20 @@ def main() -> None:
         mem = memory_probe_cuda()
     print(f"memory, fwd+bwd subm k3 256->1024: peak increase {mem['peak_increase_mb']:.1f} MB vs "
           f"input+output+weight grad {mem['in_out_wgrad_mb']:.1f} MB = {mem['ratio']:.2f}x")
-    try:
-        import spconv  # noqa: F401
-        print("spconv is importable, but the side-by-side run is not implemented yet")
-    except ImportError:
-        print("spconv: not importable, side-by-side skipped")
+    side = spconv_side_by_side(args.spconv_python, args.repeat, args.threads)
+    if side is None:
+        print(f"spconv: not importable by {args.spconv_python}, side-by-side skipped "
+              "(pip install spconv, or --spconv-python PATH of an environment that has it)")
+    else:
+        print("spconv 2.x side by side (same cells, rulebooks cached as our kernel maps):")
+        for r in rows:
+            sp = side.get(r["layer"], {})
+            fwd = sp.get("fwd_ms")
+            fb = sp.get("fwd_bwd_ms")
+            print(f"  {r['layer']:34s} spconv fwd {fwd:7.1f} ms = {fwd / r['fwd_ms']:.2f}x ours"
+                  + (f"; fwd+bwd {fb:7.1f} ms = {fb / r['fwd_bwd_ms']:.2f}x ours" if fb else ""))
+        if side.get("_fb_error"):
+            print(f"  spconv fwd+bwd failed: {side['_fb_error']}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"layers": rows, "memory": mem, "machine": machine_line()}, f, indent=1)

@@ -38,9 +38,9 @@ def _column_minima(xyz: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray
 
 
 def fit_ground_plane(xyz: np.ndarray, seed: int = 0, iterations: int = 200,
-                     tolerance: float = 0.2) -> np.ndarray:
+                     tolerance: float = 0.2, _minima=None) -> np.ndarray:
     """Plane (a, b, c, d), a x + b y + c z + d = 0 with c > 0 and unit normal, of the ground."""
-    _, _, cand = _column_minima(xyz, GROUND_CELL)
+    _, _, cand = _minima if _minima is not None else _column_minima(xyz, GROUND_CELL)
     if len(cand) < 3:
         raise ValueError("points: too few columns to fit a ground plane")
     rng = np.random.default_rng(seed)
@@ -74,9 +74,10 @@ def height_above_plane(xyz: np.ndarray, plane: np.ndarray) -> np.ndarray:
 
 def ground_mask(xyz: np.ndarray, ground_band: float = 0.25, seed: int = 0) -> np.ndarray:
     """True for points within ``ground_band`` above the local ground (or below it)."""
-    plane = fit_ground_plane(xyz, seed)
+    minima = _column_minima(xyz, GROUND_CELL)
+    plane = fit_ground_plane(xyz, seed, _minima=minima)
     h = height_above_plane(xyz, plane)
-    col, lowest, _ = _column_minima(xyz, GROUND_CELL)
+    col, lowest, _ = minima
     low_h = h[lowest]
     local = np.where(np.abs(low_h) < 0.5, low_h, 0.0)  # column ground relative to the plane
     return h - local[col] < ground_band
@@ -94,15 +95,22 @@ def voxel_downsample_exact(xyz: np.ndarray, num_points: int, seed: int = 0) -> n
         _, inv, counts = np.unique(pack_cells(keys), return_inverse=True, return_counts=True)
         return inv.reshape(-1), counts
 
-    lo, hi = 1e-4, float(np.ptp(xyz, axis=0).max()) + 1.0
+    # bracket the voxel size (occupied voxels fall roughly as size^-2 on surfaces), then bisect
+    hi = float(np.ptp(xyz, axis=0).max()) + 1.0
+    lo = hi
+    while len(voxels(lo)[1]) < num_points:
+        lo /= 4.0
+        if lo < 1e-6:
+            raise ValueError(f"points: fewer than {num_points} distinct positions")
+    hi = min(hi, lo * 4.0)
     for _ in range(30):
+        if hi / lo < 1.01:
+            break
         mid = np.sqrt(lo * hi)
         if len(voxels(mid)[1]) >= num_points:
             lo = mid
         else:
             hi = mid
-        if hi / lo < 1.01:
-            break
     inv, counts = voxels(lo)
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, inv, xyz)

@@ -60,7 +60,7 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
                   world_fix: Optional[np.ndarray] = None, csv_name: str = "pointcloud_locations.csv",
                   subdir: str = "pointcloud_submaps", skip_bad: bool = False,
                   progress: bool = True, reported_positions: Optional[np.ndarray] = None,
-                  prevoxel: Optional[float] = None, memo: Optional[dict] = None) -> Locations:
+                  prevoxel: Optional[float] = 0.05, memo: Optional[dict] = None) -> Locations:
     """Write submaps of one run to ``out_root/run_dir/subdir`` and its CSV; returns the locations.
 
     ``poses`` [N, 4, 4] map scan i to the world; ``sensor_to_world`` (pose-frame calibration,
@@ -92,6 +92,7 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
         done = {t: (n, e) for t, n, e in zip(old.timestamps, old.northing, old.easting)}
     cache: dict = {}
     rows: List[tuple] = []
+    emitted: set = set()
     it = centres
     if progress:
         from tqdm import tqdm
@@ -103,6 +104,9 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
             continue
         mid = int(members[np.argmin(np.abs(dist[members] - c))])
         stamp = stamps[mid]
+        if stamp in emitted:  # a gap in the trajectory: two centres share their nearest scan
+            continue
+        emitted.add(stamp)
         target = out_dir / subdir / f"{stamp}.bin"
         centre = pos[mid]
         if target.is_file() and stamp in done:
