@@ -7,8 +7,8 @@ import time
 import torch
 
 
-def timeit(fn, repeat: int = 5, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` in seconds."""
+def timeit(fn, repeat: int = 5, warmup: int = 1, best: bool = False) -> float:
+    """Median (or with ``best``, the fastest) wall time of ``fn()`` in seconds."""
     for _ in range(warmup):
         fn()
     times = []
@@ -21,15 +21,16 @@ def timeit(fn, repeat: int = 5, warmup: int = 1) -> float:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     times.sort()
-    return times[len(times) // 2]
+    return times[0] if best else times[len(times) // 2]
 
 
-def gemm_rate(m: int, k: int, n: int, device="cpu", dtype=torch.float32, repeat: int = 5) -> float:
-    """Dense torch.mm rate [m, k] @ [k, n] in GMAC/s on this machine."""
+def gemm_rate(m: int, k: int, n: int, device="cpu", dtype=torch.float32, repeat: int = 5,
+              best: bool = False) -> float:
+    """Dense torch.mm rate [m, k] @ [k, n] in GMAC/s on this machine: of the median run, or with
+    ``best`` of the fastest (compare like with like: median with median, best with best)."""
     a = torch.randn(m, k, device=device, dtype=dtype)
     b = torch.randn(k, n, device=device, dtype=dtype)
-    t = timeit(lambda: torch.mm(a, b), repeat=repeat)
-    return m * k * n / t / 1e9
+    return m * k * n / timeit(lambda: torch.mm(a, b), repeat=repeat, best=best) / 1e9
 
 
 def machine_line() -> str:

@@ -76,6 +76,47 @@ def per_layer(model, x):
     return dict(stats)
 
 
+def gemm_shapes(model, x):
+    """(M, Cin, Cout) of every per-offset GEMM one forward performs (from the kernel maps)."""
+    shapes = []
+    handles = []
+    for m in model.modules():
+        if isinstance(m, (Conv3d, ConvTranspose3d)):
+            def post(mod, inp, out):
+                key = ("kmap", inp[0].cset.id, out.cset.id, mod.kernel_size, mod.dilation,
+                       mod.transposed)
+                kmap = inp[0].manager.cache[key]
+                shapes.extend((n, mod.in_channels, mod.out_channels) for n in kmap.counts if n)
+            handles.append(m.register_forward_hook(post))
+    with torch.no_grad():
+        model(x)
+    for h in handles:
+        h.remove()
+    return shapes
+
+
+def dense_equivalent_s(shapes, device, rounds: int = 3) -> float:
+    """Time of exactly these GEMMs as plain dense torch.mm on contiguous operands (no gather,
+    scatter, norm or activation): the roofline of this forward on this machine (best round)."""
+    bufs = {}
+    best = float("inf")
+    for _ in range(rounds):
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for m, cin, cout in shapes:
+            key = (cin, cout)
+            if key not in bufs or bufs[key][0].shape[0] < m:
+                bufs[key] = (torch.randn(max(m, 1), cin, device=device),
+                             torch.randn(cin, cout, device=device))
+            a, w = bufs[key]
+            torch.mm(a[:m], w)
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def map_build_ms(model, clouds, device) -> float:
     """Kernel-map and coordinate-set build time of one forward (all maps built cold)."""
     from minkunext.sparse import kernel_map as km
@@ -119,6 +160,7 @@ def bench_model(name, clouds, device, repeat):
     infer()
     _reset_peak(device)
     t_inf = timeit(infer, repeat=repeat, warmup=0)
+    t_inf_best = timeit(infer, repeat=repeat, warmup=0, best=True)
     peak_inf = _peak(device)
     model.train()
 
@@ -134,11 +176,14 @@ def bench_model(name, clouds, device, repeat):
     layers = per_layer(model, collate(clouds, 0.01, device=device))
     gmacs = sum(s["gmacs"] for s in layers.values())
     t_maps = map_build_ms(model, clouds, device)
+    t_dense = dense_equivalent_s(gemm_shapes(model, collate(clouds, 0.01, device=device)), device)
     return model, {
         "model": name, "params": nparams, "batch": n, "infer_s": t_inf, "clouds_per_s": n / t_inf,
         "train_s": t_train, "train_ms_per_cloud": t_train / n * 1e3, "peak_infer_mb": peak_inf,
         "peak_train_mb": peak_train, "gmacs_per_cloud": gmacs / n,
-        "infer_gmac_s": gmacs / t_inf, "map_ms": t_maps, "layers": layers}
+        "infer_gmac_s": gmacs / t_inf, "infer_best_s": t_inf_best,
+        "infer_best_gmac_s": gmacs / t_inf_best, "map_ms": t_maps, "dense_equiv_s": t_dense,
+        "layers": layers}
 
 
 def main() -> None:
@@ -152,20 +197,28 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(machine_line())
     clouds = street_batch(16, 4096, seed=0)
-    rate = gemm_rate(16384, 256, 256, device=args.device)
-    print(f"dense GEMM reference torch.mm [16384, 256] @ [256, 256]: {rate:.1f} GMAC/s")
+    shape = (16384, 256, 256)
+    print("dense GEMM reference: torch.mm [16384, 256] @ [256, 256], measured beside each model")
     results = []
     for name in args.models:
         _, r = bench_model(name, clouds, args.device, args.repeat)
-        r["gemm_gmac_s"] = rate
+        rate = gemm_rate(*shape, device=args.device, repeat=7)
+        rate_best = gemm_rate(*shape, device=args.device, repeat=7, best=True)
+        r["gemm_gmac_s"], r["gemm_best_gmac_s"] = rate, rate_best
         results.append(r)
-        print(f"\n{name}: {r['params']:,} parameters, batch {r['batch']} x 4096 points")
+        print(f"\n{name}: {r['params']:,} parameters, batch {r['batch']} x 4096 points "
+              f"(GEMM reference: median {rate:.1f}, best {rate_best:.1f} GMAC/s)")
         print(f"  inference: {r['infer_s']:.3f} s/batch = {r['clouds_per_s']:.1f} clouds/s, peak "
               f"memory {r['peak_infer_mb']:.0f} MB")
         print(f"  training fwd+bwd: {r['train_s']:.3f} s/batch = {r['train_ms_per_cloud']:.1f} "
               f"ms/cloud, peak memory {r['peak_train_mb']:.0f} MB")
-        print(f"  MACs: {r['gmacs_per_cloud']:.2f} GMAC/cloud; inference {r['infer_gmac_s']:.1f} "
-              f"GMAC/s = {100 * r['infer_gmac_s'] / rate:.1f} % of the dense GEMM rate")
+        print(f"  MACs: {r['gmacs_per_cloud']:.2f} GMAC/cloud; inference median "
+              f"{r['infer_gmac_s']:.1f} GMAC/s = {100 * r['infer_gmac_s'] / rate:.1f} % of the "
+              f"median GEMM rate; best {r['infer_best_gmac_s']:.1f} GMAC/s = "
+              f"{100 * r['infer_best_gmac_s'] / rate_best:.1f} % of the best GEMM rate")
+        print(f"  the same per-offset GEMMs as dense torch.mm take {r['dense_equiv_s']:.3f} s: "
+              f"the forward runs at {100 * r['dense_equiv_s'] / r['infer_best_s']:.1f} % of that "
+              f"roofline (best forward)")
         print(f"  kernel maps + coordinate sets: {r['map_ms']:.1f} ms = "
               f"{100 * r['map_ms'] / 1e3 / r['infer_s']:.1f} % of the forward")
         top = sorted(r["layers"].items(), key=lambda kv: -kv[1]["ms"])[:10]
@@ -176,7 +229,7 @@ def main() -> None:
                   f"{s['gmacs'] / max(s['ms'], 1e-9) * 1e3:6.1f} GMAC/s")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"machine": machine_line(), "gemm_gmac_s": rate, "results": results}, f,
+            json.dump({"machine": machine_line(), "results": results}, f,
                       indent=1)
 
 
