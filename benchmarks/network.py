@@ -195,7 +195,8 @@ def main() -> None:
     ap.add_argument("--json", help="also write the figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    print(machine_line())
+    from minkunext.runtime import tune_cpu_allocator
+    print(machine_line() + f", glibc allocator tuned: {tune_cpu_allocator()}")
     clouds = street_batch(16, 4096, seed=0)
     shape = (16384, 256, 256)
     print("dense GEMM reference: torch.mm [16384, 256] @ [256, 256], measured beside each model")

@@ -175,7 +175,8 @@ def main() -> None:
     if args.memory_only:
         print(json.dumps(memory_probe()))
         return
-    print(machine_line())
+    from minkunext.runtime import tune_cpu_allocator
+    print(machine_line() + f", glibc allocator tuned: {tune_cpu_allocator()}")
     x = collate(street_batch(16), 0.01, device=args.device)
     print(f"batch: 16 clouds x 4096 points -> {len(x)} cells at cell 0.01")
     rows = [run_layer(x, spec, args.device, args.repeat) for spec in LAYERS]

@@ -192,3 +192,16 @@ def test_kernel_map_paths_agree(rng, k, transposed):
         canon.append(torch.stack([kidx[order], i[order], o[order]]))
     assert canon[0].shape[1] > len(x)
     assert torch.equal(canon[0], canon[1]) and torch.equal(canon[0], canon[2])
+
+
+@pytest.mark.parametrize("k", [3, 5])
+def test_mirrored_submanifold_map_equals_direct_lookup(rng, k):
+    from minkunext.sparse.kernel_map import _pairs_checked, build_kernel_map
+    x = random_cells(rng, (90, 1, 40), stride=2, channels=1)
+    kmap = build_kernel_map(x.cset, x.cset, k, 1, False)
+    kidx = torch.repeat_interleave(torch.arange(k ** 3), torch.tensor(kmap.counts))
+    ref = _pairs_checked(x.cset, x.cset, kernel_offsets(k) * 2)
+
+    def canon(kk, i, o):
+        return torch.sort((kk * 10**6 + o) * 10**6 + i).values
+    assert torch.equal(canon(kidx, kmap.in_idx, kmap.out_idx), canon(*ref))

@@ -15,7 +15,7 @@ Layout (as MinkowskiEngine 0.5.4 stores kernels, so the authors' checkpoints loa
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List
+from typing import List, Optional
 
 import torch
 
@@ -70,10 +70,21 @@ def build_kernel_map(in_set: CoordinateSet, out_set: CoordinateSet, kernel_size:
     if n_out == 0 or len(in_set) == 0:
         empty = torch.zeros(0, dtype=torch.long, device=device)
         return KernelMap(empty, empty, [0] * kv, [False] * kv, len(in_set), n_out)
+    if kv == 1 and in_set is out_set:  # k=1 on the same cells: row i -> row i
+        rows = torch.arange(n_out, device=device)
+        return KernelMap(rows, rows, [n_out], [True], n_out, n_out)
     manager = in_set.manager
     reach = int(offs.abs().max()) + max(in_set.stride, out_set.stride)
     if reach >= manager.pad:
         kidx, in_idx, out_idx = _pairs_checked(in_set, out_set, offs)
+    elif dilation == 1 and k > 1 and in_set is out_set and k % 2 == 1 and not transposed:
+        # submanifold: offsets i and k^3-1-i are opposite, so their pairs are each other's
+        # swapped; look up the columns up to the centre one and mirror the others
+        centre = (k * k - 1) // 2
+        kidx, in_idx, out_idx = _pairs_columns(in_set, out_set, offs, k, unit, centre + 1)
+        mirror = (kidx % (k * k)) < centre
+        kidx = torch.cat([kidx, kv - 1 - kidx[mirror]])
+        in_idx, out_idx = torch.cat([in_idx, out_idx[mirror]]), torch.cat([out_idx, in_idx[mirror]])
     elif dilation == 1 and k > 1:
         kidx, in_idx, out_idx = _pairs_columns(in_set, out_set, offs, k, unit)
     else:
@@ -123,7 +134,7 @@ def _pairs_linear(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Ten
 
 
 def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Tensor, k: int,
-                   unit: int):
+                   unit: int, num_columns: Optional[int] = None):
     """One look-up per (dx, dy) column: the k z-neighbours of a cell are the next k sorted keys.
 
     Keys have z fastest, so the input cells with z in [z + zmin, z + zmin + (k-1) unit] of one
@@ -142,9 +153,10 @@ def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Te
     sk = in_set.sorted_keys
     parts = []
     step = max(1, _QUERY_ROWS // (len(out_set) * k))
-    for s in range(0, k * k, step):
+    for s in range(0, num_columns or k * k, step):
         # queries in sorted order: each searchsorted walks the keys monotonically (cache friendly)
-        base = out_set.sorted_keys[None, :] + deltas[s:s + step, None]  # [B, n_out]
+        stop = min(s + step, num_columns or k * k)
+        base = out_set.sorted_keys[None, :] + deltas[s:stop, None]  # [B, n_out]
         pos0 = torch.searchsorted(sk, base)
         for j in range(k):
             pos = (pos0 + j).clamp_(max=n_in - 1)
