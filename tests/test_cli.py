@@ -19,3 +19,9 @@ def test_evaluate_missing_root_is_clear(tmp_path, capsys):
 def test_unknown_subcommand():
     with pytest.raises(SystemExit):
         main(["frobnicate"])
+
+
+def test_allocator_tuning_is_idempotent():
+    from minkunext.runtime import tune_cpu_allocator
+    first = tune_cpu_allocator()
+    assert isinstance(first, bool) and tune_cpu_allocator() == first
