@@ -70,10 +70,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_eval_sets(args: argparse.Namespace) -> int:
     from .data.pnv import build_evaluation_sets, save_evaluation_sets
-    for area in args.areas:
+    from .data.pnv import get_area
+    for name in args.areas:
+        area = get_area(name)
         db, q = build_evaluation_sets(args.root, area)
-        paths = save_evaluation_sets(db, q, args.out, area)
-        print(f"{area}: {len(db)} runs, {sum(map(len, db))} database submaps, "
+        paths = save_evaluation_sets(db, q, args.out, area.name)
+        print(f"{area.name}: {len(db)} runs, {sum(map(len, db))} database submaps, "
               f"{sum(map(len, q))} queries -> {paths[0]}, {paths[1]}")
     return 0
 
@@ -194,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     areas = ["oxford", "university", "residential", "business"]
     p = sub.add_parser("evaluate", help="recall table of a model on a PointNetVLAD-layout folder")
     p.add_argument("--root", required=True, help="benchmark root (holds oxford/, inhouse_datasets/)")
-    p.add_argument("--areas", nargs="+", default=areas, choices=areas)
+    p.add_argument("--areas", nargs="+", default=areas,
+                   help=f"area names ({', '.join(areas)}) or area.json files of your own areas")
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model name (default minkunext)")
     p.add_argument("--batch-size", type=int, default=16)
@@ -204,7 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_evaluate)
     p = sub.add_parser("eval-sets", help="write the evaluation pickles of areas")
     p.add_argument("--root", required=True)
-    p.add_argument("--areas", nargs="+", default=areas, choices=areas)
+    p.add_argument("--areas", nargs="+", default=areas,
+                   help=f"area names ({', '.join(areas)}) or area.json files")
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_eval_sets)
     p = sub.add_parser("tuples", help="training tuples of a protocol (npz; optional pickle)")

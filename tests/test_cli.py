@@ -25,3 +25,18 @@ def test_allocator_tuning_is_idempotent():
     from minkunext.runtime import tune_cpu_allocator
     first = tune_cpu_allocator()
     assert isinstance(first, bool) and tune_cpu_allocator() == first
+
+
+def test_evaluate_and_eval_sets_on_a_generated_town(tmp_path, capsys):
+    pytest.importorskip("embreex")
+    assert main(["synth", "--out", str(tmp_path), "--preset", "tiny", "--runs", "2"]) == 0
+    area = str(tmp_path / "synth" / "area.json")
+    assert main(["eval-sets", "--root", str(tmp_path), "--areas", area,
+                 "--out", str(tmp_path / "sets")]) == 0
+    assert (tmp_path / "sets" / "synth_evaluation_query.pickle").is_file()
+    assert main(["evaluate", "--root", str(tmp_path), "--areas", area, "--model", "minkloc3d",
+                 "--out", str(tmp_path / "res")]) == 0
+    out = capsys.readouterr().out
+    assert "untrained" in out and "| minkloc3d (untrained) |" in out
+    assert (tmp_path / "res" / "results.json").is_file()
+    assert main(["evaluate", "--root", str(tmp_path), "--areas", "atlantis"]) == 2
