@@ -141,7 +141,6 @@ def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Te
     (batch, x, y) column are contiguous in key order; with dilation 1 there are at most k of them.
     """
     device = offs.device
-    n_in = len(in_set)
     # kernel index i = a + k b + k^2 c; the z offset depends on c only
     zvals = offs[:: k * k, 2]  # z offset of c = 0..k-1
     zmin = int(zvals.min())
@@ -150,21 +149,27 @@ def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Te
     deltas = in_set.manager.key_delta(base_offs)
     zlookup = torch.full((k,), -1, dtype=torch.long, device=device)
     zlookup[((zvals - zmin) // unit)] = torch.arange(k, device=device)
-    sk = in_set.sorted_keys
+    # k sentinel keys past the end: a walk off the end lands on one and fails the range test
+    big = torch.iinfo(torch.long).max // 2
+    sk = torch.cat([in_set.sorted_keys, torch.full((k,), big, dtype=torch.long, device=device)])
+    order = in_set.order
+    n_out = len(out_set)
     parts = []
-    step = max(1, _QUERY_ROWS // (len(out_set) * k))
+    step = max(1, _QUERY_ROWS // (n_out * k))
     for s in range(0, num_columns or k * k, step):
         # queries in sorted order: each searchsorted walks the keys monotonically (cache friendly)
         stop = min(s + step, num_columns or k * k)
         base = out_set.sorted_keys[None, :] + deltas[s:stop, None]  # [B, n_out]
-        pos0 = torch.searchsorted(sk, base)
+        pos0 = torch.searchsorted(in_set.sorted_keys, base)  # sk[pos0] >= base: diff >= 0
         for j in range(k):
-            pos = (pos0 + j).clamp_(max=n_in - 1)
+            pos = pos0 + j
             diff = sk[pos] - base
-            ok = (diff >= 0) & (diff <= (k - 1) * unit) & (pos0 + j < n_in)
+            ok = diff <= (k - 1) * unit
             if unit > 1:
                 ok &= torch.remainder(diff, unit) == 0
-            nz = ok.nonzero()
-            c = zlookup[diff[ok] // unit]
-            parts.append((nz[:, 0] + s + c * k * k, in_set.order[pos[ok]], out_set.order[nz[:, 1]]))
+            flat = ok.view(-1).nonzero().squeeze(1)
+            col = flat % n_out
+            c = zlookup[diff.view(-1)[flat] // unit]
+            parts.append((flat // n_out + s + c * k * k, order[pos.view(-1)[flat]],
+                          out_set.order[col]))
     return tuple(torch.cat(p) for p in zip(*parts))
