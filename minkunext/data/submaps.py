@@ -112,42 +112,50 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
         if target.is_file() and stamp in done:
             rows.append((stamp, done[stamp][0], done[stamp][1]))
             continue
-        clouds = []
-        for i in members:
-            if i not in cache:
-                cache[i] = _checked_scan(scans[i], i, options, skip_bad)
-            pts = cache[i]
-            if pts is None:
-                continue
-            xyz = pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3]
-            keep = np.all(np.abs(xyz[:, :2] - centre[:2]) <= options.crop, axis=1)
-            clouds.append(xyz[keep] - centre)
-        for i in [k for k in cache if k < members[0]]:
-            del cache[i]  # scans behind the window are not needed again
-        cloud = np.concatenate(clouds) if clouds else np.zeros((0, 3))
-        if prevoxel and len(cloud):
-            _, first = np.unique(pack_cells(np.floor(cloud / prevoxel).astype(np.int64)),
-                                 return_index=True)
-            cloud = cloud[np.sort(first)]
         key = (mid, round(float(c), 6))
-        try:
-            if memo is not None and key in memo:
-                sub = memo[key]
-            else:
-                sub = make_submap(cloud, options.num_points, options.remove_ground)
-                if memo is not None:
-                    memo[key] = sub
-        except ValueError as e:
-            if not skip_bad:
-                raise ValueError(f"submap at {c:.1f} m (scan {stamp}): {e}") from None
-            log.warning("skipping submap at %.1f m (scan %s): %s", c, stamp, e)
-            continue
+        if memo is not None and key in memo:  # built by an earlier call over the same scans
+            sub = memo[key]
+        else:
+            try:
+                sub = make_submap(_accumulate(scans, members, cache, world, centre, options,
+                                              skip_bad, prevoxel),
+                                  options.num_points, options.remove_ground)
+            except ValueError as e:
+                if not skip_bad:
+                    raise ValueError(f"submap at {c:.1f} m (scan {stamp}): {e}") from None
+                log.warning("skipping submap at %.1f m (scan %s): %s", c, stamp, e)
+                continue
+            if memo is not None:
+                memo[key] = sub
         write_submap(target, sub)
         rows.append((stamp, float(report[mid, 1]), float(report[mid, 0])))  # northing y, easting x
     loc = Locations([r[0] for r in rows], np.array([r[1] for r in rows]),
                     np.array([r[2] for r in rows]))
     write_locations(csv_path, loc)
     return loc
+
+
+def _accumulate(scans, members, cache: dict, world: np.ndarray, centre: np.ndarray,
+                options: SubmapOptions, skip_bad: bool, prevoxel: Optional[float]) -> np.ndarray:
+    """Points of the scans ``members`` in the world frame around ``centre`` (cropped, thinned)."""
+    clouds = []
+    for i in members:
+        if i not in cache:
+            cache[i] = _checked_scan(scans[i], i, options, skip_bad)
+        pts = cache[i]
+        if pts is None:
+            continue
+        xyz = pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3]
+        keep = np.all(np.abs(xyz[:, :2] - centre[:2]) <= options.crop, axis=1)
+        clouds.append(xyz[keep] - centre)
+    for i in [k for k in cache if k < members[0]]:
+        del cache[i]  # scans behind the window are not needed again
+    cloud = np.concatenate(clouds) if clouds else np.zeros((0, 3))
+    if prevoxel and len(cloud):
+        _, first = np.unique(pack_cells(np.floor(cloud / prevoxel).astype(np.int64)),
+                             return_index=True)
+        cloud = cloud[np.sort(first)]
+    return cloud
 
 
 def _checked_scan(src: ScanSource, i: int, options: SubmapOptions, skip_bad: bool):
