@@ -253,7 +253,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     tune_cpu_allocator()
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, ImportError) as e:
         print(f"minkunext {args.command}: error: {e}", file=sys.stderr)
         return 2
 
