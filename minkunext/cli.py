@@ -184,6 +184,38 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_embed(args: argparse.Namespace) -> int:
+    import io
+    from pathlib import Path
+
+    import numpy as np
+
+    from .data.pnv import read_submap
+    from .data.preprocess import make_submap
+    from .data.readers import read_points
+    from .data.safe_pickle import atomic_write_bytes
+    from .embedding import embed_clouds
+    args.model_given = args.model is not None
+    args.model = args.model or "minkunext"
+    model, trained = _load_model(args)
+    if not trained:
+        print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
+    files = []
+    for item in args.inputs:
+        p = Path(item)
+        files += sorted(q for q in p.iterdir() if q.is_file()) if p.is_dir() else [p]
+    if not files:
+        raise FileNotFoundError(f"{args.inputs}: no input files")
+    clouds = [make_submap(read_points(f)) if args.raw else read_submap(f) for f in files]
+    desc = embed_clouds(model, clouds, batch_size=args.batch_size, device=args.device,
+                        progress=True)
+    buf = io.BytesIO()
+    np.savez(buf, paths=np.array([str(f) for f in files]), descriptors=desc)
+    atomic_write_bytes(args.out, buf.getvalue())
+    print(f"{len(files)} clouds -> descriptors {desc.shape} in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -239,6 +271,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scan file names are frame numbers into the pose list")
     p.add_argument("--skip-bad", action="store_true")
     p.set_defaults(func=_cmd_prepare)
+    p = sub.add_parser("embed", help="descriptors of submaps (or raw scans with --raw) -> .npz")
+    p.add_argument("inputs", nargs="+", help="files or folders of benchmark .bin submaps / scans")
+    p.add_argument("--out", required=True, help="output .npz (paths, descriptors)")
+    p.add_argument("--raw", action="store_true",
+                   help="inputs are raw metric scans: ground removal + 4096 points first")
+    p.add_argument("--checkpoint")
+    p.add_argument("--model", default=None)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--device", default=None)
+    p.set_defaults(func=_cmd_embed)
     p = sub.add_parser("demo", help="the main job: synthetic town -> eval sets -> recall table")
     p.add_argument("--out", default="minkunext-demo")
     p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"])

@@ -40,3 +40,26 @@ def test_evaluate_and_eval_sets_on_a_generated_town(tmp_path, capsys):
     assert "untrained" in out and "| minkloc3d (untrained) |" in out
     assert (tmp_path / "res" / "results.json").is_file()
     assert main(["evaluate", "--root", str(tmp_path), "--areas", "atlantis"]) == 2
+
+
+def test_embed_submaps_and_raw_scans(tmp_path, capsys):
+    import numpy as np
+
+    from minkunext.data.pnv import write_submap
+    from minkunext.models import create_model, save_checkpoint
+    from test_preprocess import street_scan
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_submap(tmp_path / "maps" / f"{i}.bin", rng.uniform(-1, 1, (4096, 3)))
+    np.save(tmp_path / "scan.npy", street_scan(rng, 20000))
+    model = create_model("minkloc3d", planes=(8, 8, 8), descriptor_dim=16)
+    save_checkpoint(model, tmp_path / "m.pt")
+    assert main(["embed", str(tmp_path / "maps"), "--checkpoint", str(tmp_path / "m.pt"),
+                 "--out", str(tmp_path / "d.npz")]) == 0
+    with np.load(tmp_path / "d.npz") as z:
+        assert z["descriptors"].shape == (3, 16) and len(z["paths"]) == 3
+    assert main(["embed", str(tmp_path / "scan.npy"), "--raw", "--checkpoint",
+                 str(tmp_path / "m.pt"), "--out", str(tmp_path / "r.npz")]) == 0
+    assert main(["embed", str(tmp_path / "scan.npy"), "--checkpoint", str(tmp_path / "m.pt"),
+                 "--out", str(tmp_path / "bad.npz")]) == 2  # not a 4096-point submap
+    assert "scan.npy" in capsys.readouterr().err
