@@ -32,27 +32,23 @@ def _cmd_embed_smoke(args: argparse.Namespace) -> int:
 
 
 def _load_model(args: argparse.Namespace):
+    """The model of ``--checkpoint`` (``--model`` names its registry entry if given), else an
+    untrained ``--model`` (default minkunext), said plainly; returns (model, trained)."""
     import torch
 
     from .models import create_model, load_pretrained
     if args.checkpoint:
-        model = load_pretrained(args.checkpoint, name=args.model if args.model_given else None)
-        trained = True
-    else:
-        torch.manual_seed(0)
-        model = create_model(args.model)
-        trained = False
-    return model, trained
+        return load_pretrained(args.checkpoint, name=args.model), True
+    args.model = args.model or "minkunext"
+    torch.manual_seed(0)
+    print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
+    return create_model(args.model), False
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluation.benchmark import evaluate
     from .evaluation.report import results_markdown, write_results
-    args.model_given = args.model is not None
-    args.model = args.model or "minkunext"
-    model, trained = _load_model(args)
-    if not trained:
-        print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
+    model, _ = _load_model(args)
     results = evaluate(model, args.root, areas=args.areas, batch_size=args.batch_size,
                        device=args.device, skip_bad=args.skip_bad)
     label = args.checkpoint or f"{args.model} (untrained)"
@@ -195,11 +191,7 @@ def _cmd_embed(args: argparse.Namespace) -> int:
     from .data.readers import read_points
     from .data.safe_pickle import atomic_write_bytes
     from .embedding import embed_clouds
-    args.model_given = args.model is not None
-    args.model = args.model or "minkunext"
-    model, trained = _load_model(args)
-    if not trained:
-        print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
+    model, _ = _load_model(args)
     files = []
     for item in args.inputs:
         p = Path(item)
