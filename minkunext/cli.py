@@ -189,7 +189,7 @@ def _cmd_embed(args: argparse.Namespace) -> int:
     from .data.pnv import read_submap
     from .data.preprocess import make_submap
     from .data.readers import read_points
-    from .data.safe_pickle import atomic_write_bytes
+    from .atomic import atomic_write_bytes
     from .embedding import embed_clouds
     model, _ = _load_model(args)
     files = []

@@ -2,13 +2,14 @@
 with ``pickle.load`` as it is)."""
 from __future__ import annotations
 
-import io
 import os
 import pickle
 from pathlib import Path
 from typing import Any, Dict, Tuple, Union
 
 import numpy as np
+
+from ..atomic import atomic_write_bytes
 
 _NUMPY = {
     ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
@@ -64,33 +65,9 @@ def safe_load(path: Union[str, os.PathLike], allow_numpy: bool = False,
         raise ValueError(f"{path}: not a safe pickle of plain data ({e})") from None
 
 
-def safe_loads(data: bytes, **kw) -> Any:
-    try:
-        return _Restricted(io.BytesIO(data), kw.get("allow_numpy", False),
-                           kw.get("allow_training_tuples", False)).load()
-    except (pickle.UnpicklingError, EOFError) as e:
-        raise ValueError(f"not a safe pickle of plain data ({e})") from None
-
-
-def atomic_write_bytes(path: Union[str, os.PathLike], data: bytes) -> None:
-    """Write to a temporary file beside ``path`` then rename over it."""
-    import tempfile
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def dump(obj: Any, path: Union[str, os.PathLike]) -> None:
     """Pickle plain data atomically (protocol 4, readable by the released code)."""
     atomic_write_bytes(path, pickle.dumps(obj, protocol=4))
 
 
-__all__: Tuple[str, ...] = ("safe_load", "safe_loads", "dump", "atomic_write_bytes", "TrainingTuple")
+__all__: Tuple[str, ...] = ("safe_load", "dump", "TrainingTuple")

@@ -7,7 +7,7 @@ from typing import Tuple, Union
 
 import numpy as np
 
-from ..data.safe_pickle import atomic_write_bytes
+from ..atomic import atomic_write_bytes
 
 
 class DescriptorIndex:

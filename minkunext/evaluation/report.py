@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Dict
 
-from ..data.safe_pickle import atomic_write_bytes
+from ..atomic import atomic_write_bytes
 
 COLUMNS = [("oxford", "Oxford"), ("university", "U.S."), ("residential", "R.A."),
            ("business", "B.D."), ("mean", "Mean")]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import io
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Union
 
@@ -20,6 +19,7 @@ import torch
 from torch import nn
 
 from .. import __version__
+from ..atomic import atomic_write_bytes
 from .registry import create_model, model_config
 
 FORMAT = "minkunext-checkpoint"
@@ -148,22 +148,10 @@ def load_pretrained(source: StateSource, name: Optional[str] = None) -> nn.Modul
 
 
 def atomic_save(obj: Any, path: Union[str, os.PathLike]) -> None:
-    """torch.save to a temporary file in the same folder, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """torch.save, written atomically."""
     buf = io.BytesIO()
     torch.save(obj, buf)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def save_checkpoint(model: nn.Module, path: Union[str, os.PathLike],

@@ -52,9 +52,6 @@ class CoordinateSet:
             found &= valid
         return torch.where(found, self.order[pos], torch.full_like(pos, -1))
 
-    def batch_index(self) -> torch.Tensor:
-        return self.coords[:, 0]
-
 
 class CoordinateManager:
     """Owns the coordinate sets and kernel maps of one forward pass."""

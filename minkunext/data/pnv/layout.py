@@ -10,7 +10,7 @@ from typing import List, Optional, Sequence, Union
 
 import numpy as np
 
-from ..safe_pickle import atomic_write_bytes
+from ...atomic import atomic_write_bytes
 from .areas import Area
 
 PathLike = Union[str, os.PathLike]

@@ -11,7 +11,8 @@ from typing import List, Sequence, Union
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..safe_pickle import TrainingTuple, atomic_write_bytes, dump, safe_load
+from ...atomic import atomic_write_bytes
+from ..safe_pickle import TrainingTuple, dump, safe_load
 from .areas import Area, get_area
 from .layout import PathLike, in_test_region, list_runs, read_locations, submap_path
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..pnv.areas import Area
 from ..pnv.layout import PathLike
-from ..safe_pickle import atomic_write_bytes
+from ...atomic import atomic_write_bytes
 from ..submaps import SubmapOptions, build_submaps
 from .lidar import PushBroomLidar, RayCaster, SpinningLidar, objects_to_triangles, scan, sensor_offset
 from .routes import drive, gps_noise, serpentine_loop
