@@ -46,8 +46,10 @@ def _peak(device) -> float:
 
 
 def per_layer(model, x):
-    """Forward once with hooks: time and MACs of every convolution (by module name)."""
+    """Forward once with hooks: time and MACs of every convolution (by module name), and the
+    (M, Cin, Cout) of every per-offset GEMM it performs (from the kernel maps)."""
     stats = defaultdict(lambda: {"ms": 0.0, "gmacs": 0.0, "kind": ""})
+    shapes = []
     handles = []
     for name, m in model.named_modules():
         if isinstance(m, (Conv3d, ConvTranspose3d)):
@@ -66,6 +68,7 @@ def per_layer(model, x):
                 s = stats[name]
                 s["ms"] += (time.perf_counter() - mod._t0) * 1e3
                 s["gmacs"] += kmap.num_pairs * mod.in_channels * mod.out_channels / 1e9
+                shapes.extend((n, mod.in_channels, mod.out_channels) for n in kmap.counts if n)
                 s["kind"] = (f"{'convtr' if mod.transposed else 'conv'} k{mod.kernel_size} "
                              f"s{mod.stride} {mod.in_channels}->{mod.out_channels} ts{x_in.stride}")
             handles += [m.register_forward_pre_hook(pre), m.register_forward_hook(post)]
@@ -73,26 +76,7 @@ def per_layer(model, x):
         model(x)
     for h in handles:
         h.remove()
-    return dict(stats)
-
-
-def gemm_shapes(model, x):
-    """(M, Cin, Cout) of every per-offset GEMM one forward performs (from the kernel maps)."""
-    shapes = []
-    handles = []
-    for m in model.modules():
-        if isinstance(m, (Conv3d, ConvTranspose3d)):
-            def post(mod, inp, out):
-                key = ("kmap", inp[0].cset.id, out.cset.id, mod.kernel_size, mod.dilation,
-                       mod.transposed)
-                kmap = inp[0].manager.cache[key]
-                shapes.extend((n, mod.in_channels, mod.out_channels) for n in kmap.counts if n)
-            handles.append(m.register_forward_hook(post))
-    with torch.no_grad():
-        model(x)
-    for h in handles:
-        h.remove()
-    return shapes
+    return dict(stats), shapes
 
 
 def dense_equivalent_s(shapes, device, rounds: int = 3) -> float:
@@ -173,10 +157,10 @@ def bench_model(name, clouds, device, repeat):
     t_train = timeit(train_step, repeat=max(2, repeat // 2), warmup=0)
     peak_train = _peak(device)
     model.eval()
-    layers = per_layer(model, collate(clouds, 0.01, device=device))
+    layers, shapes = per_layer(model, collate(clouds, 0.01, device=device))
     gmacs = sum(s["gmacs"] for s in layers.values())
     t_maps = map_build_ms(model, clouds, device)
-    t_dense = dense_equivalent_s(gemm_shapes(model, collate(clouds, 0.01, device=device)), device)
+    t_dense = dense_equivalent_s(shapes, device)
     return model, {
         "model": name, "params": nparams, "batch": n, "infer_s": t_inf, "clouds_per_s": n / t_inf,
         "train_s": t_train, "train_ms_per_cloud": t_train / n * 1e3, "peak_infer_mb": peak_inf,

@@ -77,14 +77,9 @@ def evaluate(model: nn.Module, benchmark_root, areas: Sequence[str] = ("oxford",
              batch_size: int = 16, device=None, skip_bad: bool = False,
              progress: bool = True) -> Dict[str, dict]:
     """Per-area results and their mean (areas weighted equally) under key ``'mean'``."""
-    results = {}
-    for a in areas:
-        area = get_area(a)  # validates names up front: an unknown one fails before embedding
-        results[area.name] = None
-    for a in areas:
-        area = get_area(a)
-        results[area.name] = evaluate_area(model, benchmark_root, area, batch_size, device,
-                                           skip_bad, progress=progress)
+    resolved = [get_area(a) for a in areas]  # an unknown area fails before any embedding
+    results = {area.name: evaluate_area(model, benchmark_root, area, batch_size, device, skip_bad,
+                                        progress=progress) for area in resolved}
     results["mean"] = mean_of(results)
     return results
 
