@@ -1,0 +1,89 @@
+"""Truncated Smooth-AP (MinkLoc3Dv2's ranking loss, as MinkUNeXt trains with it)."""
+from __future__ import annotations
+
+from typing import Dict, Tuple
+
+import torch
+
+
+def _sigmoid(x: torch.Tensor, tau: float) -> torch.Tensor:
+    """``1 / (1 + exp(-x / tau))`` with the exponent clamped to [-50, 50], as released."""
+    return 1.0 / (1.0 + torch.exp(torch.clamp(-x / tau, -50.0, 50.0)))
+
+
+def euclidean_similarity(embeddings: torch.Tensor) -> torch.Tensor:
+    """``-||e_q - e_z||`` for every pair [B, B] (exact differences, zero-safe gradient)."""
+    return -torch.cdist(embeddings, embeddings, compute_mode="donot_use_mm_for_euclid_dist")
+
+
+def _check(embeddings: torch.Tensor, positives_mask: torch.Tensor,
+           negatives_mask: torch.Tensor) -> None:
+    if embeddings.dim() != 2:
+        raise ValueError(f"embeddings: expected [B, D], got {tuple(embeddings.shape)}")
+    b = embeddings.shape[0]
+    for name, m in (("positives_mask", positives_mask), ("negatives_mask", negatives_mask)):
+        if m.dtype != torch.bool or tuple(m.shape) != (b, b):
+            raise ValueError(f"{name}: expected a boolean [{b}, {b}] mask, got {m.dtype} "
+                             f"{tuple(m.shape)}")
+    if bool((positives_mask & negatives_mask).any()):
+        raise ValueError("positives_mask / negatives_mask: a pair is marked both positive and negative")
+    if bool(positives_mask.diagonal().any()) or bool(negatives_mask.diagonal().any()):
+        raise ValueError("positives_mask / negatives_mask: must be False on the diagonal")
+
+
+class TruncatedSmoothAP:
+    """``1 - mean AP`` over the queries of a batch with at least one positive.
+
+    For query q and each of its ``positives_per_query`` most similar in-batch positives p:
+    ``rank_P = 1 + sum_{z in P, z != p} sig((s_qz - s_qp) / tau)``, ``rank_all = rank_P + sum_{z in
+    N} sig(...)``; AP_q is the mean of ``rank_P / rank_all`` over the chosen (existing) positives.
+    Items neither positive nor negative of q take no part. ``s`` is the negative Euclidean distance.
+    """
+
+    def __init__(self, tau: float = 0.01, positives_per_query: int = 4):
+        if not tau > 0:
+            raise ValueError(f"tau: expected > 0, got {tau!r}")
+        if int(positives_per_query) != positives_per_query or positives_per_query < 1:
+            raise ValueError(f"positives_per_query: expected a positive integer, got "
+                             f"{positives_per_query!r}")
+        self.tau = float(tau)
+        self.positives_per_query = int(positives_per_query)
+
+    def __call__(self, embeddings: torch.Tensor, positives_mask: torch.Tensor,
+                 negatives_mask: torch.Tensor) -> Tuple[torch.Tensor, Dict[str, float]]:
+        _check(embeddings, positives_mask, negatives_mask)
+        device = embeddings.device
+        pos = positives_mask.to(device)
+        neg = negatives_mask.to(device)
+        emb = embeddings if embeddings.dtype == torch.float64 else embeddings.float()
+        b = emb.shape[0]
+        s = euclidean_similarity(emb)
+        k = min(self.positives_per_query, b)
+        s_pos = s.detach().masked_fill(~pos, float("-inf"))
+        top = torch.topk(s_pos, k=k, dim=1, largest=True, sorted=True).indices  # [B, k]
+        n_pos = pos.sum(1)
+        # sig[q, j, z] = sigmoid((s_qz - s_q,top[q,j]) / tau)
+        sig = _sigmoid(s.unsqueeze(1) - s.gather(1, top).unsqueeze(2), self.tau)
+        not_self = torch.ones_like(sig).scatter_(2, top.unsqueeze(2), 0.0)
+        rank_p = (sig * (pos.unsqueeze(1) * not_self)).sum(2) + 1.0
+        rank_all = rank_p + (sig * neg.unsqueeze(1)).sum(2)
+        valid = torch.arange(k, device=device).unsqueeze(0) < n_pos.unsqueeze(1)  # [B, k]
+        n_valid = valid.sum(1)
+        use = n_valid > 0
+        stats: Dict[str, float] = {"num_queries": int(use.sum()), "batch_size": b}
+        if not bool(use.any()):
+            raise ValueError("positives_mask: no query of the batch has a positive")
+        ap = ((rank_p / rank_all) * valid)[use].sum(1) / n_valid[use]
+        loss = 1.0 - ap.mean()
+        with torch.no_grad():
+            d = -s.detach()
+            n_neg = neg.sum(1)
+            stats.update({
+                "loss": float(loss), "ap": float(ap.mean()),
+                "positives_per_query": float(n_pos.float().mean()),
+                "negatives_per_query": float(n_neg.float().mean()),
+                "positive_distance": float(d[pos].mean()) if bool(pos.any()) else float("nan"),
+                "negative_distance": float(d[neg].mean()) if bool(neg.any()) else float("nan"),
+                "embedding_norm": float(emb.detach().norm(dim=1).mean()),
+            })
+        return loss, stats

@@ -1,0 +1,96 @@
+"""One optimiser step over a large batch by multistaged backpropagation (as MinkLoc3Dv2 /
+MinkUNeXt train): memory scales with the chunk, not the batch."""
+from __future__ import annotations
+
+import contextlib
+from typing import Callable, Dict, List, Optional, Sequence
+
+import torch
+from torch import nn
+
+from ..sparse import SparseTensor
+
+ChunkSource = Callable[[], SparseTensor]
+Gather = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _autocast(device: torch.device, dtype: Optional[torch.dtype]):
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+def _input(chunk) -> SparseTensor:
+    return chunk() if callable(chunk) else chunk
+
+
+def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask: torch.Tensor,
+                     negatives_mask: torch.Tensor, optimizer: Optional[torch.optim.Optimizer] = None,
+                     amp_dtype: Optional[torch.dtype] = None, scaler=None,
+                     gather: Optional[Gather] = None, local_offset: int = 0,
+                     grad_scale: float = 1.0,
+                     after_backward: Optional[Callable[[], None]] = None) -> Dict[str, float]:
+    """(1) embed every chunk without gradients (the model in its current mode), (2) the loss on
+    all embeddings and its gradient w.r.t. them, (3) embed each chunk again with gradients and
+    backpropagate its slice of that gradient; then one optimiser step (when ``optimizer``).
+
+    ``chunks``: SparseTensors or callables returning one (called once per stage). Distributed:
+    ``gather`` turns this process's embeddings into the global batch's, ``local_offset`` is where
+    this process's rows start in it, ``grad_scale`` multiplies the backpropagated gradient and
+    ``after_backward`` runs before the step (e.g. an all-reduce of the parameter gradients).
+    Returns the loss statistics; raises FloatingPointError on a non-finite loss (no step taken).
+    """
+    if not chunks:
+        raise ValueError("chunks: empty batch")
+    device = next(model.parameters()).device
+    with torch.no_grad(), _autocast(device, amp_dtype):
+        local = torch.cat([model(_input(c)).float() for c in chunks])
+    embeddings = gather(local) if gather is not None else local
+    embeddings = embeddings.detach().requires_grad_(True)
+    with torch.enable_grad():
+        loss, stats = loss_fn(embeddings, positives_mask, negatives_mask)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss {float(loss)} (statistics {stats})")
+        loss.backward()
+    grad = embeddings.grad[local_offset:local_offset + local.shape[0]] * grad_scale
+    del embeddings, loss
+    if optimizer is not None:
+        optimizer.zero_grad(set_to_none=True)
+    row = 0
+    for c in chunks:
+        with _autocast(device, amp_dtype):
+            y = model(_input(c)).float()
+        g = grad[row:row + y.shape[0]]
+        if scaler is not None:
+            g = scaler.scale(g)
+        y.backward(g)
+        row += y.shape[0]
+    if after_backward is not None:
+        after_backward()
+    if optimizer is not None:
+        if scaler is not None:
+            scaler.step(optimizer)
+            scaler.update()
+        else:
+            optimizer.step()
+    return stats
+
+
+def single_pass_step(model: nn.Module, batch: SparseTensor, loss_fn, positives_mask: torch.Tensor,
+                     negatives_mask: torch.Tensor,
+                     optimizer: Optional[torch.optim.Optimizer] = None) -> Dict[str, float]:
+    """The plain step (one forward of the whole batch with gradients): the reference."""
+    if optimizer is not None:
+        optimizer.zero_grad(set_to_none=True)
+    loss, stats = loss_fn(model(batch).float(), positives_mask, negatives_mask)
+    loss.backward()
+    if optimizer is not None:
+        optimizer.step()
+    return stats
+
+
+def split(items: Sequence, size: int) -> List[Sequence]:
+    """Consecutive chunks of at most ``size`` items."""
+    if size < 1:
+        raise ValueError(f"batch_split_size: expected >= 1, got {size}")
+    return [items[s:s + size] for s in range(0, len(items), size)]
