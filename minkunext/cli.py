@@ -208,6 +208,51 @@ def _cmd_embed(args: argparse.Namespace) -> int:
     return 0
 
 
+def _training_data(args: argparse.Namespace):
+    """(training set, validation [(root, Area)]) from --tuples, --areas or --protocol."""
+    from .data.pnv import PROTOCOLS, build_training_tuples, get_area, import_training_pickle
+    from .data.pnv.tuples import TrainingSet, area_training_tuples, concat_training_sets
+    if args.tuples:
+        ts = (TrainingSet.load(args.tuples) if args.tuples.endswith(".npz")
+              else import_training_pickle(args.tuples))
+        names = args.areas or []
+    elif args.areas:
+        areas = [get_area(a) for a in args.areas]
+        ts = concat_training_sets([area_training_tuples(args.root, a) for a in areas])
+        names = areas
+    else:
+        ts = build_training_tuples(args.root, args.protocol)
+        names = [n for n in PROTOCOLS[args.protocol]]
+    val = [] if args.no_val else [(args.root, get_area(a)) for a in (args.val_areas or names)]
+    return ts, val
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .training.config import load_config
+    from .training.distributed import init_from_env, local_device
+    from .training.trainer import Trainer
+    cfg = load_config(args.config, args.set or [])
+    dist = init_from_env(local_device(cfg.device))
+    ts, val = _training_data(args)
+    usable = sum(len(ts.positives(i)) > 0 for i in range(len(ts)))
+    if dist.is_main:
+        print(f"training {cfg.model} on {len(ts)} submaps ({usable} with a positive) for "
+              f"{cfg.epochs} epochs, batch {cfg.batch_size} in chunks of {cfg.batch_split_size}"
+              + (f", {dist.world_size} processes" if dist.enabled else "")
+              + (f", amp {cfg.amp}" if cfg.amp else "") + f" -> {args.out}")
+    trainer = Trainer(cfg, ts, args.root, args.out, val_areas=val, dist=dist)
+    summary = trainer.fit(resume=args.resume)
+    if not dist.is_main:
+        return 0
+    print(f"{summary['status']}: {summary['epochs']} epochs, {summary['steps']} steps in "
+          f"{summary['elapsed_s']:.0f} s")
+    if summary["status"] == "completed":
+        print(f"final model {summary['model']} (minkunext evaluate --checkpoint {summary['model']})")
+        return 0
+    print(f"resumable checkpoint {summary['last']} (run again with --resume)")
+    return 130 if summary["status"] == "interrupted" else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -241,6 +286,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--pickle", help="also export PointNetVLAD's dict-of-dicts pickle here")
     p.set_defaults(func=_cmd_tuples)
+    p = sub.add_parser("train", help="train a model (Truncated Smooth-AP, multistaged backprop)")
+    p.add_argument("--config", default="baseline",
+                   help="preset (baseline, refined, demo, tiny) or a YAML file")
+    p.add_argument("--root", required=True, help="benchmark root holding the training submaps")
+    p.add_argument("--areas", nargs="+",
+                   help="train on these areas' training parts (names or area.json files)")
+    p.add_argument("--protocol", default="baseline", choices=["baseline", "refined"],
+                   help="without --areas: the paper's training set of this protocol")
+    p.add_argument("--tuples", help="a training-tuple .npz or a released training pickle")
+    p.add_argument("--val-areas", nargs="+", help="validate on these areas (default: the "
+                   "training areas that have test sets)")
+    p.add_argument("--no-val", action="store_true", help="no validation")
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="override config keys, e.g. "
+                   "lr=0.002 augmentation.erase_p=0.2")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pth")
+    p.add_argument("--out", default="minkunext-train", help="output folder")
+    p.set_defaults(func=_cmd_train)
     p = sub.add_parser("synth", help="generate a synthetic multi-run town benchmark")
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"])

@@ -43,14 +43,29 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
     if not chunks:
         raise ValueError("chunks: empty batch")
     device = next(model.parameters()).device
+    if len(chunks) == 1 and gather is None and scaler is None:
+        # one chunk: a plain pass gives the same gradients (BatchNorm statistics move once)
+        if optimizer is not None:
+            optimizer.zero_grad(set_to_none=True)
+        with _autocast(device, amp_dtype):
+            y = model(_input(chunks[0])).float()
+        loss, stats = loss_fn(y, positives_mask, negatives_mask)
+        if not torch.isfinite(loss.detach()):
+            raise FloatingPointError(f"non-finite loss {loss.item()} (statistics {stats})")
+        (loss * grad_scale).backward()
+        if after_backward is not None:
+            after_backward()
+        if optimizer is not None:
+            optimizer.step()
+        return stats
     with torch.no_grad(), _autocast(device, amp_dtype):
         local = torch.cat([model(_input(c)).float() for c in chunks])
     embeddings = gather(local) if gather is not None else local
     embeddings = embeddings.detach().requires_grad_(True)
     with torch.enable_grad():
         loss, stats = loss_fn(embeddings, positives_mask, negatives_mask)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite loss {float(loss)} (statistics {stats})")
+        if not torch.isfinite(loss.detach()):
+            raise FloatingPointError(f"non-finite loss {loss.item()} (statistics {stats})")
         loss.backward()
     grad = embeddings.grad[local_offset:local_offset + local.shape[0]] * grad_scale
     del embeddings, loss

@@ -1,0 +1,300 @@
+"""The trainer: Adam + MultiStepLR over pair batches with multistaged backprop, validation with
+the PointNetVLAD protocol, atomic resumable checkpoints (every epoch and on SIGINT / SIGTERM)."""
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import torch
+
+from ..atomic import atomic_write_bytes
+from ..data.pnv.tuples import TrainingSet
+from ..models import create_model
+from ..models.checkpoint import atomic_save, save_checkpoint
+from .config import TrainConfig, config_from_dict, config_to_dict, dump_config
+from .data import BatchDataset, CloudSource, to_sparse
+from .distributed import DistContext, local_device
+from .logger import ScalarLog
+from .losses import TruncatedSmoothAP
+from .multistage import multistaged_step, split
+from .sampler import PairBatchSampler, batch_masks
+
+log = logging.getLogger(__name__)
+
+STATE_FORMAT = "minkunext-training-state"
+AMP_DTYPES = {None: None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+class TrainingError(ValueError):
+    """Training cannot go on (a non-finite loss, a checkpoint that does not fit)."""
+
+
+class Trainer:
+    """Trains ``cfg.model`` on a TrainingSet whose submaps lie under ``root``; validates on
+    ``val_areas`` ([(benchmark root, Area)]); writes ``out/last.pth``, ``out/model.pth``,
+    ``out/config.yaml``, ``out/history.json`` and ``out/scalars.csv``."""
+
+    def __init__(self, cfg: TrainConfig, training_set: TrainingSet, root, out_dir,
+                 val_areas: Sequence = (), dist: Optional[DistContext] = None,
+                 progress: bool = True):
+        self.cfg = cfg
+        self.ts = training_set
+        self.root = Path(root)
+        self.out = Path(out_dir)
+        self.val_areas = list(val_areas)
+        self.dist = dist or DistContext()
+        self.progress = progress and self.dist.is_main
+        self.device = local_device(cfg.device)
+        if cfg.amp == "fp16" and self.device.type != "cuda":
+            raise ValueError("amp: fp16 needs a CUDA device; use bf16 on the CPU")
+        usable = sum(len(training_set.positives(i)) > 0 for i in range(len(training_set)))
+        if usable < 2:
+            raise ValueError(f"training set: {usable} submap(s) with a positive; at least 2 are "
+                             "needed to form a batch of pairs")
+        self.source = CloudSource(self.root, training_set, cache=cfg.cache_clouds)
+        torch.manual_seed(cfg.seed)
+        self.model = create_model(cfg.model, **cfg.model_options).to(self.device)
+        self.dist.broadcast_parameters(self.model)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr,
+                                          weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=list(cfg.milestones), gamma=cfg.gamma)
+        self.scaler = torch.amp.GradScaler("cuda") if cfg.amp == "fp16" else None
+        self.sampler = PairBatchSampler(training_set, cfg.batch_size, seed=cfg.seed,
+                                        rank=self.dist.rank, world_size=self.dist.world_size)
+        self.loss_fn = TruncatedSmoothAP(cfg.tau, cfg.positives_per_query)
+        self.epoch, self.batch, self.step = 0, 0, 0
+        self.elapsed = 0.0
+        self.history: List[Dict] = []
+        self.skipped_batches = 0
+        self._stop: Optional[str] = None
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state(self) -> Dict:
+        sched = self.scheduler.state_dict()
+        sched["milestones"] = dict(sched["milestones"])
+        return {"format": STATE_FORMAT, "version": 1, "config": config_to_dict(self.cfg),
+                "model_name": self.model.model_name, "model_config": self.model.model_config,
+                "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": sched, "scaler": self.scaler.state_dict() if self.scaler else None,
+                "epoch": self.epoch, "batch": self.batch, "step": self.step,
+                "elapsed_s": self.elapsed, "history": self.history,
+                "skipped_batches": self.skipped_batches, "torch_rng": torch.get_rng_state(),
+                "num_training_submaps": len(self.ts)}
+
+    def save_state(self, path: Optional[Path] = None) -> Path:
+        path = path or self.out / "last.pth"
+        if self.dist.is_main:
+            atomic_save(self.state(), path)
+        return path
+
+    def load_state(self, path) -> None:
+        """Continue from a checkpoint written by :meth:`save_state` (same model and config)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no checkpoint to resume from")
+        try:
+            st = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - name the file
+            raise TrainingError(f"{path}: not a loadable training checkpoint ({e})") from None
+        if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
+            raise TrainingError(f"{path}: not a minkunext training checkpoint (a final model.pth "
+                                "or an authors' checkpoint cannot be resumed)")
+        if st["model_name"] != self.model.model_name or st["model_config"] != self.model.model_config:
+            raise TrainingError(f"{path}: holds model {st['model_name']} {st['model_config']}, but "
+                                f"this run trains {self.model.model_name} {self.model.model_config}")
+        saved = config_from_dict(st["config"], where=f"{path} config")
+        if config_to_dict(saved) != config_to_dict(self.cfg):
+            diff = sorted(k for k, v in config_to_dict(saved).items()
+                          if config_to_dict(self.cfg).get(k) != v)
+            log.warning("resuming %s with a changed config: %s", path, ", ".join(diff))
+        if st["num_training_submaps"] != len(self.ts):
+            raise TrainingError(f"{path}: was trained on {st['num_training_submaps']} submaps, "
+                                f"this training set has {len(self.ts)}")
+        self.model.load_state_dict(st["model"])
+        self.optimizer.load_state_dict(st["optimizer"])
+        sched = dict(st["scheduler"])
+        sched["milestones"] = Counter(sched["milestones"])
+        self.scheduler.load_state_dict(sched)
+        if self.scaler is not None and st.get("scaler"):
+            self.scaler.load_state_dict(st["scaler"])
+        self.epoch, self.batch, self.step = st["epoch"], st["batch"], st["step"]
+        self.elapsed, self.history = st["elapsed_s"], list(st["history"])
+        self.skipped_batches = st.get("skipped_batches", 0)
+        torch.set_rng_state(st["torch_rng"])
+
+    # -- the loop ----------------------------------------------------------------------------
+    def _loader(self, epoch: int, batches: List[List[int]], start: int):
+        items = []
+        for b in range(start, len(batches)):
+            shard = self.sampler.shard(batches[b])
+            first = self._shard_offset(batches[b])
+            items.append((b, shard, list(range(first, first + len(shard)))))
+        ds = BatchDataset(self.source, items, self.cfg.augmentation, self.cfg.quantization_size,
+                          self.cfg.seed, epoch)
+        return torch.utils.data.DataLoader(
+            ds, batch_size=None, shuffle=False, num_workers=self.cfg.num_workers,
+            pin_memory=self.device.type == "cuda", persistent_workers=False)
+
+    def _train_batch(self, item: Dict, batch: List[int]) -> Optional[Dict[str, float]]:
+        pos, neg = batch_masks(self.ts, batch)
+        if not bool(pos.any()):
+            self.skipped_batches += 1
+            log.warning("epoch %d batch %d: no positive pair, skipped", self.epoch, item["batch_no"])
+            return None
+        coords = item["coords"]
+        chunks = [(lambda c=c: to_sparse(c, self.device))
+                  for c in split(coords, self.cfg.batch_split_size)]
+        offset = self._shard_offset(batch)
+        self.model.train()
+        stats = multistaged_step(
+            self.model, chunks, self.loss_fn, pos, neg, self.optimizer,
+            amp_dtype=AMP_DTYPES[self.cfg.amp], scaler=self.scaler,
+            gather=self.dist.gather if self.dist.enabled else None, local_offset=offset,
+            after_backward=(lambda: self.dist.sum_gradients(self.model)) if self.dist.enabled else None)
+        self.dist.broadcast_buffers(self.model)
+        return stats
+
+    def _shard_offset(self, batch: List[int]) -> int:
+        import numpy as np
+        bounds = np.linspace(0, len(batch), self.dist.world_size + 1).round().astype(int)
+        return int(bounds[self.dist.rank])
+
+    def validate(self) -> Dict[str, Dict[str, float]]:
+        """AR@1 / AR@1% of the current model on every validation area."""
+        from ..evaluation.benchmark import evaluate_area
+        out = {}
+        for root, area in self.val_areas:
+            r = evaluate_area(self.model, root, area, batch_size=self.cfg.val_batch_size,
+                              device=self.device, quantization_size=self.cfg.quantization_size,
+                              progress=False)
+            out[r["area"]] = {"ar@1": r["ar@1"], "ar@1%": r["ar@1%"],
+                              "recall_at_n": r["recall_at_n"]}
+        return out
+
+    def _signal(self, signum, frame) -> None:  # noqa: ARG002
+        self._stop = signal.Signals(signum).name
+
+    def fit(self, resume: bool = False) -> Dict:
+        """Train to ``cfg.epochs`` (or until the time budget / a signal); returns a summary."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        if resume:
+            self.load_state(self.out / "last.pth")
+        if self.dist.is_main:
+            atomic_write_bytes(self.out / "config.yaml", dump_config(self.cfg).encode())
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                handlers[s] = signal.signal(s, self._signal)
+        scalars = ScalarLog(self.out, self.cfg.tensorboard, resume=resume) if self.dist.is_main else None
+        status = "completed"
+        try:
+            status = self._run(scalars)
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
+            if scalars is not None:
+                scalars.close()
+        summary = {"status": status, "epochs": self.epoch, "steps": self.step,
+                   "elapsed_s": self.elapsed, "history": self.history,
+                   "skipped_batches": self.skipped_batches, "last": str(self.out / "last.pth")}
+        if status == "completed":
+            summary["model"] = str(self.out / "model.pth")
+        return summary
+
+    def _tick(self) -> None:
+        now = time.perf_counter()
+        self.elapsed += now - self._mark
+        self._mark = now
+
+    def _run(self, scalars: Optional[ScalarLog]) -> str:
+        from tqdm import tqdm
+        cfg = self.cfg
+        self._mark = time.perf_counter()
+        while self.epoch < cfg.epochs:
+            batches = self.sampler.generate(self.epoch)
+            loader = self._loader(self.epoch, batches, self.batch)
+            t_epoch = time.perf_counter()
+            data_s = step_s = 0.0
+            sums: Dict[str, float] = {}
+            n_stats = 0
+            bar = tqdm(total=len(batches), initial=self.batch, disable=not self.progress,
+                       desc=f"epoch {self.epoch + 1}/{cfg.epochs}", unit="batch", leave=False)
+            t0 = time.perf_counter()
+            for item in loader:
+                t1 = time.perf_counter()
+                data_s += t1 - t0
+                b = int(item["batch_no"])
+                try:
+                    stats = self._train_batch(item, batches[b])
+                except FloatingPointError as e:
+                    raise TrainingError(
+                        f"epoch {self.epoch + 1} batch {b}: {e}; stopped, the last good checkpoint "
+                        f"is kept at {self.out / 'last.pth'}") from None
+                t0 = time.perf_counter()
+                step_s += t0 - t1
+                self._tick()
+                self.batch = b + 1
+                if stats is not None:
+                    self.step += 1
+                    n_stats += 1
+                    for k, v in stats.items():
+                        sums[k] = sums.get(k, 0.0) + float(v)
+                    if scalars is not None:
+                        scalars.add_many("train", {k: stats[k] for k in ("loss", "ap",
+                                         "positive_distance", "negative_distance")}, self.step)
+                    bar.set_postfix(loss=f"{stats['loss']:.4f}", ap=f"{stats['ap']:.4f}")
+                bar.update(1)
+                over = cfg.time_budget_s is not None and self.elapsed >= cfg.time_budget_s
+                if self._stop or over:
+                    bar.close()
+                    path = self.save_state()
+                    why = f"signal {self._stop}" if self._stop else f"time budget {cfg.time_budget_s} s"
+                    log.warning("stopped by %s at epoch %d batch %d; resumable checkpoint %s",
+                                why, self.epoch + 1, self.batch, path)
+                    return "interrupted" if self._stop else "time budget"
+            bar.close()
+            self.scheduler.step()
+            self.epoch += 1
+            self.batch = 0
+            record = {"epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
+                      "epoch_s": time.perf_counter() - t_epoch, "data_s": data_s,
+                      "step_s": step_s, "steps": n_stats,
+                      **{k: v / max(n_stats, 1) for k, v in sums.items()}}
+            due = cfg.val_every and self.epoch % cfg.val_every == 0
+            if self.val_areas and (due or self.epoch == cfg.epochs):
+                if self.dist.is_main:
+                    record["validation"] = self.validate()
+                self.dist.barrier()
+            self._tick()
+            self.history.append(record)
+            if scalars is not None:
+                scalars.add("epoch/lr", record["lr"], self.epoch)
+                scalars.add("epoch/data_share", data_s / max(data_s + step_s, 1e-9), self.epoch)
+                for area, v in record.get("validation", {}).items():
+                    scalars.add(f"val/{area}/ar@1", v["ar@1"], self.epoch)
+                    scalars.add(f"val/{area}/ar@1%", v["ar@1%"], self.epoch)
+                scalars.flush()
+            if self.progress:
+                print(_epoch_line(record, cfg.epochs), flush=True)
+            self.save_state()
+        if self.dist.is_main:
+            save_checkpoint(self.model, self.out / "model.pth",
+                            extra={"config": config_to_dict(cfg), "history": self.history})
+            atomic_write_bytes(self.out / "history.json", json.dumps(self.history, indent=1).encode())
+        return "completed"
+
+
+def _epoch_line(r: Dict, epochs: int) -> str:
+    s = (f"epoch {r['epoch']}/{epochs}: loss {r.get('loss', float('nan')):.4f} "
+         f"AP {r.get('ap', float('nan')):.4f} lr {r['lr']:.2g} "
+         f"{r['epoch_s']:.1f} s (data {100 * r['data_s'] / max(r['data_s'] + r['step_s'], 1e-9):.0f} %)")
+    for area, v in r.get("validation", {}).items():
+        s += f" | {area} AR@1 {v['ar@1']:.1f} AR@1% {v['ar@1%']:.1f}"
+    return s
