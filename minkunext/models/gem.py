@@ -5,10 +5,13 @@ import torch
 from torch import nn
 
 from ..sparse import SparseTensor, global_avg_pool
+from ..sparse.functional import autocast_dtype
 
 
 class GeM(nn.Module):
-    """``(mean over cells of clamp(x, eps)^p)^(1/p)`` per batch item, ``p`` learnable (initial 3)."""
+    """``(mean over cells of clamp(x, eps)^p)^(1/p)`` per batch item, ``p`` learnable (initial 3).
+
+    Under ``torch.autocast`` it computes in fp32 and returns fp32 descriptors."""
 
     def __init__(self, p: float = 3.0, eps: float = 1e-6):
         super().__init__()
@@ -21,12 +24,15 @@ class GeM(nn.Module):
             empty = (counts == 0).nonzero().flatten().tolist()
             raise ValueError(f"batch items {empty} have no cells: a descriptor of nothing is "
                              "undefined (drop empty clouds before embedding)")
-        if torch.is_grad_enabled() and (self.p.requires_grad or x.feats.requires_grad):
+        feats = x.feats
+        if feats.dtype != torch.float32 and autocast_dtype(feats) is not None:
+            feats = feats.float()  # autocast: x^p and its mean in fp32
+        if torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad):
             p = self.p
-            powered = x.feats.clamp(min=self.eps).pow(p)
+            powered = feats.clamp(min=self.eps).pow(p)
         else:  # inference: a Python exponent, in place (x^3 as two multiplications)
             p = float(self.p)
-            base = x.feats.clamp(min=self.eps)
+            base = feats.clamp(min=self.eps)
             powered = base * base * base if p == 3.0 else base.pow_(p)
         return global_avg_pool(x.replace(powered)).pow(1.0 / p)
 

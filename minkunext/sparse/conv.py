@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from .coords import CoordinateSet, unique_rows
-from .functional import sparse_conv
+from .functional import autocast_dtype, sparse_conv
 from .kernel_map import build_kernel_map, kernel_offsets
 from .tensor import SparseTensor
 
@@ -55,11 +55,11 @@ class _ConvBase(nn.Module):
         kmap = x.manager.cached(key, lambda: build_kernel_map(
             x.cset, out_set, self.kernel_size, self.dilation, self.transposed))
         weight = self.weight
-        if weight.dtype != x.feats.dtype:
+        if weight.dtype != x.feats.dtype and autocast_dtype(x.feats, weight) is None:
             raise ValueError(f"input: features are {x.feats.dtype} but the weight is {weight.dtype}")
-        out = sparse_conv(x.feats, weight, kmap)
+        out = sparse_conv(x.feats, weight, kmap)  # in the autocast dtype under autocast
         if self.bias is not None:
-            out = out + self.bias
+            out = out + self.bias.to(out.dtype)
         return SparseTensor.from_set(out_set, out)
 
     def extra_repr(self) -> str:

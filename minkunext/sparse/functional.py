@@ -2,23 +2,52 @@
 
 The function saves only its input features and weight; backward walks the kernel map again, so no
 per-offset intermediate is kept between forward and backward.
+
+Under ``torch.autocast`` (CPU or CUDA, bf16 or fp16) features and weight are cast to the autocast
+dtype: the GEMMs, the scatter accumulation and the output are in that dtype; gradients come back in
+the dtype of each input (fp32 for fp32 parameters, whose gradient is accumulated in fp32). float64
+is never cast. Outside autocast nothing is cast.
+
+On CPU, bf16 / fp16 GEMMs run in oneDNN, which compiles a kernel for every new shape (about 1 ms,
+more than most per-offset GEMMs take) and keeps about a thousand; the per-offset pair counts change
+with every batch. In those dtypes the row count of every GEMM is therefore one of a few sizes
+(256, 384, 512, 768, 1024, ...): gathers go into zero-padded buffers and the full-tensor products
+of the centre offset are done in fixed-size blocks.
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Iterator, Optional, Tuple
 
 import torch
 
 from .kernel_map import KernelMap
 
+_AUTOCAST_ELIGIBLE = (torch.float32, torch.float16, torch.bfloat16)
 
 # Transient gather / product buffers hold at most this many elements (rows are processed in chunks).
 _CHUNK_ELEMENTS = 1 << 20
 
+# Smallest padded GEMM row count (CPU bf16 / fp16).
+_MIN_ROWS = 256
 
-def _chunks(kmap: KernelMap, width: int):
-    """(kernel index, in rows, out rows, identity) with at most _CHUNK_ELEMENTS // width rows."""
-    rows = max(256, _CHUNK_ELEMENTS // max(width, 1))
+
+def autocast_dtype(*tensors: torch.Tensor) -> Optional[torch.dtype]:
+    """The dtype autocast computes in on the tensors' device, or None: autocast is off there, or a
+    tensor is not fp32 / fp16 / bf16 (float64 is never cast)."""
+    device = tensors[0].device.type
+    if not (torch.amp.is_autocast_available(device) and torch.is_autocast_enabled(device)):
+        return None
+    if any(t.dtype not in _AUTOCAST_ELIGIBLE for t in tensors):
+        return None
+    return torch.get_autocast_dtype(device)
+
+
+def _chunk_rows(width: int) -> int:
+    return max(_MIN_ROWS, _CHUNK_ELEMENTS // max(width, 1))
+
+
+def _chunks(kmap: KernelMap, rows: int):
+    """(kernel index, in rows, out rows, identity) with at most ``rows`` rows (identity: all)."""
     for i, in_idx, out_idx, ident in kmap.groups():
         if ident:
             yield i, in_idx, out_idx, True
@@ -34,7 +63,7 @@ def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) ->
         out = torch.mm(feats, weight[ident[0]])
     else:
         out = feats.new_zeros(kmap.num_out, weight.shape[2])
-    for i, in_idx, out_idx, is_ident in _chunks(kmap, width):
+    for i, in_idx, out_idx, is_ident in _chunks(kmap, _chunk_rows(width)):
         if ident and i == ident[0]:
             continue
         if is_ident:
@@ -44,39 +73,161 @@ def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) ->
     return out
 
 
+def _conv_backward(grad_out: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor,
+                   kmap: KernelMap, need_x: bool, need_w: bool, weight_dtype: torch.dtype):
+    grad_x: Optional[torch.Tensor] = torch.zeros_like(feats) if need_x else None
+    # the weight gradient sums every pair of the map: accumulated in the parameter's dtype
+    grad_w: Optional[torch.Tensor] = (torch.zeros_like(weight, dtype=weight_dtype)
+                                      if need_w else None)
+    mixed_w = need_w and grad_w.dtype != weight.dtype
+    rows = _chunk_rows(max(weight.shape[1], weight.shape[2]))
+    for i, in_idx, out_idx, ident in _chunks(kmap, rows):
+        if ident:
+            g, x = grad_out, feats
+        else:
+            g = grad_out.index_select(0, out_idx)
+            x = feats.index_select(0, in_idx) if need_w else None
+        if mixed_w:
+            grad_w[i].add_(torch.mm(x.t(), g))
+        elif need_w:
+            grad_w[i].addmm_(x.t(), g)
+        if need_x:
+            if ident:
+                grad_x.addmm_(g, weight[i].t())
+            else:
+                grad_x.index_add_(0, in_idx, torch.mm(g, weight[i].t()))
+    return grad_x, grad_w
+
+
+# ---- CPU bf16 / fp16: GEMM row counts from a few sizes ------------------------------------------
+def _uses_buckets(t: torch.Tensor) -> bool:
+    return t.device.type == "cpu" and t.dtype in (torch.bfloat16, torch.float16)
+
+
+def _bucket(m: int) -> int:
+    """Padded row count for m rows: the smallest of 256, 384, 512, 768, ... (2^k, 3 2^(k-1)) >= m."""
+    if m <= _MIN_ROWS:
+        return _MIN_ROWS
+    p = 1 << (m - 1).bit_length()
+    return p * 3 // 4 if m <= p * 3 // 4 else p
+
+
+def _bucket_rows(width: int) -> int:
+    """Chunk rows for the bucketed path: the largest bucket <= the plain chunk size."""
+    rows = _chunk_rows(width)
+    p = 1 << (rows.bit_length() - 1)
+    return p * 3 // 2 if p * 3 // 2 <= rows else p
+
+
+def _gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """src[idx] in a buffer of _bucket(len(idx)) rows, the padding rows zero."""
+    m = idx.numel()
+    buf = src.new_empty(_bucket(m), src.shape[1])
+    torch.index_select(src, 0, idx, out=buf[:m])
+    buf[m:].zero_()
+    return buf
+
+
+def _blocks(t: torch.Tensor, rows: int) -> Iterator[Tuple[int, int, torch.Tensor]]:
+    """(start, stop, block) over the rows of t: views of ``rows`` rows, the last one copied into a
+    zero-padded buffer of its bucket's size."""
+    n = t.shape[0]
+    for s in range(0, n, rows):
+        e = min(s + rows, n)
+        if e - s == rows:
+            yield s, e, t[s:e]
+        else:
+            buf = t.new_empty(_bucket(e - s), t.shape[1])
+            buf[:e - s] = t[s:e]
+            buf[e - s:].zero_()
+            yield s, e, buf
+
+
+def _mm_rows(dst: torch.Tensor, a: torch.Tensor, w: torch.Tensor, rows: int,
+             accumulate: bool) -> None:
+    """dst = a @ w (or dst += a @ w), in row blocks of bucketed sizes."""
+    for s, e, blk in _blocks(a, rows):
+        if blk.shape[0] == e - s:
+            if accumulate:
+                dst[s:e].addmm_(blk, w)
+            else:
+                torch.mm(blk, w, out=dst[s:e])
+        elif accumulate:
+            dst[s:e] += torch.mm(blk, w)[:e - s]
+        else:
+            dst[s:e] = torch.mm(blk, w)[:e - s]
+
+
+def _conv_forward_buckets(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    rows = _bucket_rows(max(weight.shape[1], weight.shape[2]))
+    ident = [i for i, flag in enumerate(kmap.identity) if flag and kmap.counts[i]]
+    if ident:  # the centre of a submanifold conv covers every row: start from it, no zero fill
+        out = feats.new_empty(kmap.num_out, weight.shape[2])
+        _mm_rows(out, feats, weight[ident[0]], rows, accumulate=False)
+    else:
+        out = feats.new_zeros(kmap.num_out, weight.shape[2])
+    for i, in_idx, out_idx, is_ident in _chunks(kmap, rows):
+        if ident and i == ident[0]:
+            continue
+        if is_ident:
+            _mm_rows(out, feats, weight[i], rows, accumulate=True)
+        else:
+            m = in_idx.numel()
+            out.index_add_(0, out_idx, torch.mm(_gather(feats, in_idx), weight[i])[:m])
+    return out
+
+
+def _conv_backward_buckets(grad_out: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor,
+                           kmap: KernelMap, need_x: bool, need_w: bool, weight_dtype: torch.dtype):
+    grad_x: Optional[torch.Tensor] = torch.zeros_like(feats) if need_x else None
+    grad_w: Optional[torch.Tensor] = (torch.zeros_like(weight, dtype=weight_dtype)
+                                      if need_w else None)
+    rows = _bucket_rows(max(weight.shape[1], weight.shape[2]))
+    for i, in_idx, out_idx, ident in _chunks(kmap, rows):
+        if ident:
+            if need_w:  # padding rows are zero in both blocks: they add nothing
+                for (_, _, x), (_, _, g) in zip(_blocks(feats, rows), _blocks(grad_out, rows)):
+                    grad_w[i].add_(torch.mm(x.t(), g))
+            if need_x:
+                _mm_rows(grad_x, grad_out, weight[i].t(), rows, accumulate=True)
+            continue
+        m = in_idx.numel()
+        g = _gather(grad_out, out_idx)
+        if need_w:
+            grad_w[i].add_(torch.mm(_gather(feats, in_idx).t(), g))
+        if need_x:
+            grad_x.index_add_(0, in_idx, torch.mm(g, weight[i].t())[:m])
+    return grad_x, grad_w
+
+
 class SparseConvFunction(torch.autograd.Function):
     """out[o] = sum over pairs (p, o, i) of the kernel map of feats[p] @ weight[i]."""
 
     @staticmethod
-    def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+                dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+        ctx.feats_dtype, ctx.weight_dtype = feats.dtype, weight.dtype
+        if dtype is not None:  # autocast: compute (and save) in the low precision
+            feats, weight = feats.to(dtype), weight.to(dtype)
         ctx.save_for_backward(feats, weight)
         ctx.kmap = kmap
+        if _uses_buckets(feats):
+            return _conv_forward_buckets(feats, weight, kmap)
         return _conv_forward(feats, weight, kmap)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
         feats, weight = ctx.saved_tensors
-        kmap: KernelMap = ctx.kmap
-        grad_out = grad_out.contiguous()
-        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        grad_x: Optional[torch.Tensor] = torch.zeros_like(feats) if need_x else None
-        grad_w: Optional[torch.Tensor] = torch.zeros_like(weight) if need_w else None
-        for i, in_idx, out_idx, ident in _chunks(kmap, max(weight.shape[1], weight.shape[2])):
-            if ident:
-                g, x = grad_out, feats
-            else:
-                g = grad_out.index_select(0, out_idx)
-                x = feats.index_select(0, in_idx) if need_w else None
-            if need_w:
-                grad_w[i].addmm_(x.t(), g)
-            if need_x:
-                if ident:
-                    grad_x.addmm_(g, weight[i].t())
-                else:
-                    grad_x.index_add_(0, in_idx, torch.mm(g, weight[i].t()))
-        return grad_x, grad_w, None
+        grad_out = grad_out.to(feats.dtype).contiguous()
+        backward = _conv_backward_buckets if _uses_buckets(feats) else _conv_backward
+        grad_x, grad_w = backward(grad_out, feats, weight, ctx.kmap, ctx.needs_input_grad[0],
+                                  ctx.needs_input_grad[1], ctx.weight_dtype)
+        if grad_x is not None:
+            grad_x = grad_x.to(ctx.feats_dtype)
+        return grad_x, grad_w, None, None
 
 
 def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    """Apply a kernel map with weights [K, Cin, Cout] to features [N_in, Cin] -> [N_out, Cout]."""
-    return SparseConvFunction.apply(feats, weight, kmap)
+    """Apply a kernel map with weights [K, Cin, Cout] to features [N_in, Cin] -> [N_out, Cout]
+    (in the autocast dtype under ``torch.autocast``, see the module docstring)."""
+    return SparseConvFunction.apply(feats, weight, kmap, autocast_dtype(feats, weight))

@@ -1,11 +1,25 @@
-"""Feature-wise modules that keep the cells, concatenation, and per-item global pooling."""
+"""Feature-wise modules that keep the cells, concatenation, and per-item global pooling.
+
+Under ``torch.autocast`` the norms and the average pooling compute in fp32 (statistics, sums and
+the norms' parameter gradients in fp32; CPU's native bf16 LayerNorm backward is not accurate enough
+for the weight and bias gradients). Norms return their input's dtype, so activations, residual
+sums and concatenations stay in the low precision; pooling returns fp32.
+"""
 from __future__ import annotations
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .functional import autocast_dtype
 from .tensor import SparseTensor
+
+
+def _fp32(feats: torch.Tensor) -> torch.Tensor:
+    """``feats`` in fp32 under autocast (for statistics and sums), unchanged otherwise."""
+    if feats.dtype != torch.float32 and autocast_dtype(feats) is not None:
+        return feats.float()
+    return feats
 
 
 class BatchNorm(nn.Module):
@@ -16,7 +30,7 @@ class BatchNorm(nn.Module):
         self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace(self.bn(x.feats))
+        return x.replace(self.bn(_fp32(x.feats)).to(x.feats.dtype))
 
 
 class LayerNorm(nn.Module):
@@ -29,7 +43,8 @@ class LayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(num_features))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        return x.replace(F.layer_norm(x.feats, (x.num_channels,), self.weight, self.bias, self.eps))
+        y = F.layer_norm(_fp32(x.feats), (x.num_channels,), self.weight, self.bias, self.eps)
+        return x.replace(y.to(x.feats.dtype))
 
 
 class ReLU(nn.Module):
@@ -57,19 +72,23 @@ def _batch_counts(x: SparseTensor) -> torch.Tensor:
 
 
 def global_avg_pool(x: SparseTensor) -> torch.Tensor:
-    """Mean of the features of each batch item -> [batch_size, C] (zeros for an empty item)."""
+    """Mean of the features of each batch item -> [batch_size, C] (zeros for an empty item;
+    summed in fp32 and returned in fp32 under autocast)."""
     b = x.coords[:, 0]
-    total = x.feats.new_zeros(x.batch_size, x.num_channels).index_add(0, b, x.feats)
-    counts = _batch_counts(x).clamp(min=1).to(x.feats.dtype)
+    feats = _fp32(x.feats)
+    total = feats.new_zeros(x.batch_size, x.num_channels).index_add(0, b, feats)
+    counts = _batch_counts(x).clamp(min=1).to(feats.dtype)
     return total / counts[:, None]
 
 
 def global_max_pool(x: SparseTensor) -> torch.Tensor:
-    """Max of the features of each batch item -> [batch_size, C] (zeros for an empty item)."""
+    """Max of the features of each batch item -> [batch_size, C] (zeros for an empty item;
+    returned in fp32 under autocast)."""
     b = x.coords[:, 0]
     idx = b[:, None].expand_as(x.feats)
     out = x.feats.new_zeros(x.batch_size, x.num_channels)
-    return out.scatter_reduce(0, idx, x.feats, "amax", include_self=False)
+    out = out.scatter_reduce(0, idx, x.feats, "amax", include_self=False)
+    return _fp32(out)  # a max is exact in any precision
 
 
 class GlobalAvgPool(nn.Module):
