@@ -144,39 +144,67 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     import torch
 
+    from .data.pnv.tuples import area_training_tuples
     from .data.synth.difficulty import difficulty_report
     from .data.synth.generate import find_area, generate_town
     from .evaluation.benchmark import evaluate_area
-    from .evaluation.report import results_markdown, write_results
-    from .models import create_model
+    from .evaluation.report import methods_markdown, write_methods
+    from .models import create_model, load_pretrained
+    from .training.config import config_to_dict, load_config
+    from .training.trainer import Trainer
+    t_start = time.perf_counter()
     out = Path(args.out)
     marker = out / "synth" / "generated.json"
-    if marker.is_file() and json.loads(marker.read_text()).get("preset") == args.preset:
+    want = {"preset": args.preset, "seed": args.seed}
+    if marker.is_file() and json.loads(marker.read_text()) == want:
         area = find_area(out)
         print(f"using the town already generated in {out} (delete it to regenerate)")
     else:
-        print(f"generating the '{args.preset}' synthetic town in {out} ...")
-        st = generate_town(out, args.preset)
+        print(f"[1/4] generating the '{args.preset}' synthetic town (seed {args.seed}) in {out} ...")
+        st = generate_town(out, args.preset, seed=args.seed)
         _print_synth_stats(st)
         area = st["area"]
-        marker.write_text(json.dumps({"preset": args.preset}))
+        marker.write_text(json.dumps(want))
     diff = difficulty_report(out, area)
-    print(f"difficulty: a coarse occupancy-grid descriptor gets AR@1 {diff['occupancy_ar@1']:.1f} %; "
-          f"overlap of same-place submaps {diff['same_place_overlap']:.2f} vs 50 m apart "
-          f"{diff['far_overlap']:.2f}")
-    torch.manual_seed(0)
-    model = create_model(args.model)
-    print(f"embedding every submap with {args.model} "
-          f"({sum(p.numel() for p in model.parameters()):,} parameters) - UNTRAINED weights: "
-          "there is no training code yet, so expect numbers near what geometry alone gives")
-    t0 = time.perf_counter()
-    res = evaluate_area(model, out, area, batch_size=16)
-    print(f"embedded {res['num_submaps']} submaps in {time.perf_counter() - t0:.1f} s")
-    results = {area.name: res}
-    print(results_markdown(results, label=f"{args.model} (untrained)", published=False))
-    files = write_results(results, out / "results", label=f"{args.model} (untrained)",
-                          published=False)
-    print("wrote " + ", ".join(str(p) for p in files.values()))
+    print(f"[2/4] training-free baseline: a coarse occupancy-grid descriptor gets AR@1 "
+          f"{diff['occupancy_ar@1']:.1f} %; overlap of same-place submaps "
+          f"{diff['same_place_overlap']:.2f} vs 50 m apart {diff['far_overlap']:.2f}")
+    cfg = load_config(args.config, args.set or [])
+    train_dir = out / "train"
+    done = train_dir / "model.pth"
+    prev = train_dir / "config.yaml"
+    ts = area_training_tuples(out, area)
+    if done.is_file() and prev.is_file() and load_config(prev) == cfg:
+        print(f"[3/4] using the model already trained in {train_dir} (delete it to retrain)")
+        history = json.loads((train_dir / "history.json").read_text())
+    else:
+        print(f"[3/4] training {cfg.model} {cfg.model_options or ''} on {len(ts)} training submaps, "
+              f"{cfg.epochs} epochs (preset '{args.config}') ...")
+        resume = (train_dir / "last.pth").is_file() and prev.is_file() and load_config(prev) == cfg
+        summary = Trainer(cfg, ts, out, train_dir, val_areas=[(out, area)]).fit(resume=resume)
+        if summary["status"] != "completed":
+            print(f"training stopped ({summary['status']}); run the demo again to continue")
+            return 130
+        history = summary["history"]
+    trained = load_pretrained(done)
+    torch.manual_seed(cfg.seed)
+    untrained = create_model(cfg.model, **cfg.model_options)
+    print("[4/4] evaluating (PointNetVLAD protocol, 25 m) ...")
+    methods = {}
+    for name, model in ((f"{cfg.model} trained ({args.config} preset)", trained),
+                        (f"{cfg.model} untrained (same size)", untrained)):
+        r = evaluate_area(model, out, area, batch_size=16, progress=False)
+        methods[name] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n")}
+    methods["occupancy grid (training-free)"] = {
+        "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
+        "recall_at_n": diff["occupancy_recall_at_n"]}
+    print(methods_markdown(methods, area.name))
+    files = write_methods(methods, out / "results", area.name, extra={
+        "training": {"config": config_to_dict(cfg), "history": history,
+                     "training_submaps": len(ts)},
+        "town": want, "elapsed_s": time.perf_counter() - t_start})
+    print("wrote " + ", ".join(str(p) for p in files.values())
+          + f" in {time.perf_counter() - t_start:.0f} s")
     return 0
 
 
@@ -335,10 +363,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--device", default=None)
     p.set_defaults(func=_cmd_embed)
-    p = sub.add_parser("demo", help="the main job: synthetic town -> eval sets -> recall table")
+    p = sub.add_parser("demo", help="the main job: synthetic town -> train -> recall table")
     p.add_argument("--out", default="minkunext-demo")
-    p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"])
-    p.add_argument("--model", default="minkunext")
+    p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"],
+                   help="synthetic town preset")
+    p.add_argument("--seed", type=int, default=0, help="another seed gives another town")
+    p.add_argument("--config", default="demo", help="training preset or YAML file")
+    p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="override training config keys")
     p.set_defaults(func=_cmd_demo)
     return ap
 

@@ -27,7 +27,7 @@ def _masks(n):
 def _step(clouds, rank=0, world=1, ctx=None):
     torch.manual_seed(0)
     model = create_model("minkunext", **TINY).double().train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    opt = torch.optim.SGD(model.parameters(), lr=1.0)  # the update is the summed gradient
     bounds = np.linspace(0, BATCH, world + 1).round().astype(int)
     mine = clouds[bounds[rank]:bounds[rank + 1]]
     chunks = [collate(mine[s:s + SPLIT], dtype=torch.float64) for s in range(0, len(mine), SPLIT)]
@@ -57,6 +57,7 @@ def test_two_process_step_equals_single_process(tmp_path):
     start = {k: v.detach() for k, v in create_model("minkunext", **TINY).double().named_parameters()}
     moved = max(float((params[k] - start[k]).abs().max()) for k in params)
     assert moved > 1e-4  # the step changed the weights, so equal updates mean something
+    # an average over the two processes instead of the sum would move the weights half as far
     for r in range(2):
         got = torch.load(tmp_path / f"rank{r}.pt", weights_only=True)
         assert abs(got["loss"] - loss) < 1e-9

@@ -175,3 +175,22 @@ def test_own_checkpoint_roundtrip(tmp_path):
         load_pretrained(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_pretrained(tmp_path / "missing.pt")
+
+
+def test_gem_gradients_equal_autograd_pow():
+    """GeM's fused clamp-pow backward equals autograd through ``clamp(x, eps).pow(p)``."""
+    import torch
+    from minkunext.models.gem import _ClampPow
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(64, 5, dtype=torch.float64, generator=gen)
+    x[0, 0] = 1e-9  # below eps: clamped, no gradient
+    p = torch.tensor([2.7], dtype=torch.float64, requires_grad=True)
+    x.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: _ClampPow.apply(a, b, 1e-6), (x, p))
+    g = torch.randn(64, 5, dtype=torch.float64, generator=gen)
+    (_ClampPow.apply(x, p, 1e-6) * g).sum().backward()
+    fused = (x.grad.clone(), p.grad.clone())
+    x.grad = p.grad = None
+    (x.clamp(min=1e-6).pow(p) * g).sum().backward()
+    assert torch.allclose(fused[0], x.grad, atol=1e-12) and torch.allclose(fused[1], p.grad, atol=1e-12)
+    assert fused[0][0, 0] == 0

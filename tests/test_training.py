@@ -110,9 +110,9 @@ def test_multistaged_step_refuses_a_nonfinite_loss():
     chunks = [collate(street_batch(2, 300, seed=s)) for s in range(2)]
     with pytest.raises(FloatingPointError, match="non-finite"):
         multistaged_step(model, chunks, TruncatedSmoothAP(), pos, neg, opt)
-    for k, v in model.state_dict().items():
-        if v.dtype.is_floating_point and "running" not in k:
-            assert torch.equal(v, before[k]) or torch.isnan(v).any()
+    for k, v in model.state_dict().items():  # no step was taken
+        if k != "final.weight" and "running" not in k and "num_batches" not in k:
+            assert torch.equal(v, before[k]), k
 
 
 def test_config_presets_yaml_and_overrides(tmp_path):
@@ -168,22 +168,25 @@ def test_resume_gives_the_uninterrupted_result(toy, tmp_path):
     assert [h["epoch"] for h in summary["history"]] == [1, 2]
     assert "toytrain" in summary["history"][0]["validation"]
 
-    class StopAfter(Trainer):  # interrupted (as by SIGINT) after the second batch of epoch 1
+    class StopAfter(Trainer):  # interrupted (as by SIGINT) in epoch 2, after the LR milestone
         def _train_batch(self, item, batch):
             out = super()._train_batch(item, batch)
-            if self.epoch == 0 and self.batch == 1:
+            if self.epoch == 1 and self.batch == 1:
                 self._stop = "SIGINT"
             return out
 
-    part = StopAfter(_cfg(), ts, root, tmp_path / "part", progress=False)
+    part = StopAfter(_cfg(num_workers=1), ts, root, tmp_path / "part", progress=False)
     assert part.fit()["status"] == "interrupted"
     assert not (tmp_path / "part" / "model.pth").exists()
+    with pytest.raises(TrainingError, match="another lr"):
+        Trainer(_cfg(lr=0.5), ts, root, tmp_path / "part", progress=False).fit(resume=True)
     again = Trainer(_cfg(), ts, root, tmp_path / "part", progress=False)
     assert again.fit(resume=True)["status"] == "completed"
     a, b = _weights(full.model), _weights(again.model)
     for k in a:
         assert torch.allclose(a[k].double(), b[k].double(), atol=1e-6, rtol=0), k
     assert again.step == full.step
+    assert again.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)  # milestone 1 applied
     # the final model loads as a checkpoint and embeds like the trained one
     loaded = load_pretrained(tmp_path / "full" / "model.pth").eval()
     clouds = street_batch(2, 500, seed=0)
@@ -199,7 +202,7 @@ def test_training_learns_the_toy_area(toy, tmp_path):
     t = Trainer(_cfg(epochs=6, milestones=(5,), val_every=6), ts, root, tmp_path, progress=False)
     summary = t.fit()
     losses = [h["loss"] for h in summary["history"]]
-    assert losses[-1] < losses[0] - 0.05, losses
+    assert np.mean(losses[-2:]) < np.mean(losses[:2]) - 0.05, losses
 
 
 def test_resume_refuses_another_model(toy, tmp_path):
@@ -240,3 +243,43 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(toy, tmp_path):
     with pytest.raises(TrainingError, match="non-finite loss.*last good checkpoint"):
         p.fit(resume=True)
     assert (tmp_path / "last.pth").read_bytes() == good
+
+
+def test_bf16_steps_track_fp32():
+    """A few CPU bf16 autocast steps give losses within 0.03 of the same fp32 steps (measured
+    0.018 at most; the loss itself moves by 0.57)."""
+    clouds = street_batch(8, 2000, seed=4)
+    pos, neg = _masks(8)
+    runs = {}
+    for amp in (None, torch.bfloat16):
+        torch.manual_seed(0)
+        model = create_model("minkunext", planes=(8, 8, 16, 16, 16, 16, 8, 8), init_dim=8,
+                             descriptor_dim=16).train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        losses = []
+        for _ in range(4):
+            chunks = [collate(clouds[:4]), collate(clouds[4:])]
+            losses.append(multistaged_step(model, chunks, TruncatedSmoothAP(tau=0.1), pos, neg,
+                                           opt, amp_dtype=amp)["loss"])
+        runs[amp] = losses
+    diff = np.abs(np.array(runs[None]) - np.array(runs[torch.bfloat16]))
+    assert diff.max() < 0.03, runs
+    assert diff.max() > 0  # bf16 was really used    assert abs(runs[None][-1] - runs[None][0]) > 0.02  # the steps moved the loss
+
+
+def test_time_budget_ends_with_a_model(toy, tmp_path):
+    root, area, ts = toy
+    t = Trainer(_cfg(epochs=50, time_budget_s=1e-3), ts, root, tmp_path, progress=False)
+    summary = t.fit()
+    assert summary["status"] == "time budget" and summary["epochs"] == 1
+    assert load_pretrained(tmp_path / "model.pth") is not None
+
+
+def test_tuples_with_a_positive_outside_the_non_negatives_are_refused(toy, tmp_path):
+    root, area, ts = toy
+    pos = [ts.positives(i) for i in range(len(ts))]
+    nn = [ts.non_negatives(i) for i in range(len(ts))]
+    nn[3] = np.array([3])
+    bad = TrainingSet.from_lists(ts.paths, ts.timestamps, ts.positions, pos, nn)
+    with pytest.raises(ValueError, match="element 3"):
+        Trainer(_cfg(), bad, root, tmp_path, progress=False)

@@ -71,7 +71,7 @@ def plot_recall(results: Dict[str, dict], path) -> None:
                 linestyle="--" if key == "mean" else "-", label=key)
     ax.set_xlabel("N (top-N candidates)")
     ax.set_ylabel("Recall@N (%)")
-    ax.set_title("Recall@N per area")
+    ax.set_title("Recall@N")
     ax.grid(alpha=0.3)
     ax.legend()
     buf = io.BytesIO()
@@ -79,3 +79,24 @@ def plot_recall(results: Dict[str, dict], path) -> None:
     fig.savefig(buf, format="png")
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def methods_markdown(methods: Dict[str, dict], area: str) -> str:
+    """A Markdown table of several methods on one area: AR@1, AR@1%, Recall@5, Recall@25."""
+    lines = [f"| method ({area}) | AR@1 | AR@1% | R@5 | R@25 |", "| --- | --- | --- | --- | --- |"]
+    for name, r in methods.items():
+        rec = r["recall_at_n"]
+        lines.append(f"| {name} | {r['ar@1']:.1f} | {r['ar@1%']:.1f} | {rec[min(4, len(rec) - 1)]:.1f}"
+                     f" | {rec[-1]:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_methods(methods: Dict[str, dict], out_dir, area: str, extra: Dict = None) -> Dict[str, Path]:
+    """results.md, results.json (``{"methods": {name: {...}}, ...extra}``) and recall.png."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "results.md", methods_markdown(methods, area).encode())
+    payload = {"area": area, "methods": methods, **(extra or {})}
+    atomic_write_bytes(out / "results.json", json.dumps(payload, indent=1).encode())
+    plot_recall(methods, out / "recall.png")
+    return {"markdown": out / "results.md", "json": out / "results.json", "plot": out / "recall.png"}

@@ -8,6 +8,31 @@ from ..sparse import SparseTensor, global_avg_pool
 from ..sparse.functional import autocast_dtype
 
 
+class _ClampPow(torch.autograd.Function):
+    """``clamp(x, eps) ** p`` for a learnable scalar ``p``: one pow forward, one log backward
+    (autograd's pow would recompute x^p and x^(p-1) in backward)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, p: torch.Tensor, eps: float) -> torch.Tensor:
+        base = x.clamp(min=eps)
+        y = base.pow(p)
+        ctx.save_for_backward(base, y, p)
+        ctx.eps = eps
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        base, y, p = ctx.saved_tensors
+        gy = grad * y
+        grad_x = grad_p = None
+        if ctx.needs_input_grad[0]:
+            grad_x = gy * p / base
+            grad_x = grad_x.masked_fill_(base <= ctx.eps, 0.0) if base.numel() else grad_x
+        if ctx.needs_input_grad[1]:
+            grad_p = (gy * base.log()).sum().reshape(p.shape)
+        return grad_x, grad_p, None
+
+
 class GeM(nn.Module):
     """``(mean over cells of clamp(x, eps)^p)^(1/p)`` per batch item, ``p`` learnable (initial 3).
 
@@ -29,7 +54,7 @@ class GeM(nn.Module):
             feats = feats.float()  # autocast: x^p and its mean in fp32
         if torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad):
             p = self.p
-            powered = feats.clamp(min=self.eps).pow(p)
+            powered = _ClampPow.apply(feats, p, self.eps)
         else:  # inference: a Python exponent, in place (x^3 as two multiplications)
             p = float(self.p)
             base = feats.clamp(min=self.eps)

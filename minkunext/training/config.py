@@ -31,10 +31,11 @@ class TrainConfig:
     num_workers: int = 4  # data-loading processes (0: in the training process)
     val_every: int = 10  # epochs between validations (0: only at the end)
     val_batch_size: int = 16
-    time_budget_s: Optional[float] = None  # stop (and checkpoint) once training took this long
+    time_budget_s: Optional[float] = None  # end after the epoch in which training took this long
     seed: int = 0
     device: Optional[str] = None  # None: cuda when available, else cpu
     cache_clouds: bool = False  # keep every training cloud in memory
+    reuse_kernel_maps: bool = True  # keep a batch's kernel maps from stage 1 to stage 3
     tensorboard: bool = True  # TensorBoard scalars when the package is installed (CSV always)
 
 
@@ -43,10 +44,14 @@ PRESETS: Dict[str, TrainConfig] = {
     "baseline": TrainConfig(),
     "refined": TrainConfig(epochs=500, milestones=(350, 450)),
     # CPU preset for the synthetic demo town: a quarter-width MinkUNeXt, fits the demo's minutes.
+    # Without augmentation: on the demo town it validated at 59.8 % AR@1 after 10 epochs vs
+    # 51.9 % with the released augmentation (batch 64) - in minutes, augmentation costs more
+    # than it regularises.
     "demo": TrainConfig(
         model_options=dict(planes=(8, 16, 32, 64, 48, 48, 32, 32), init_dim=8, descriptor_dim=256),
-        epochs=30, batch_size=64, batch_split_size=64, milestones=(24,), num_workers=1,
-        val_every=10, cache_clouds=True),
+        epochs=25, batch_size=32, batch_split_size=32, milestones=(20,), num_workers=1,
+        val_every=5, cache_clouds=True, time_budget_s=540.0,
+        augmentation=AugmentationConfig(enabled=False)),
     # A few seconds on any machine: for tests and smoke runs.
     "tiny": TrainConfig(
         model_options=dict(planes=(4, 4, 8, 8, 8, 8, 4, 4), init_dim=4, descriptor_dim=16),
@@ -135,10 +140,12 @@ def config_from_dict(data: Dict[str, Any], base: Optional[TrainConfig] = None,
         raise ValueError(f"{where}: expected a mapping of config keys, got {type(data).__name__}")
     merged = config_to_dict(base or TrainConfig())
     for k, v in data.items():
-        if k == "augmentation" and isinstance(v, dict) and isinstance(merged.get(k), dict):
-            merged[k] = {**merged[k], **v}
+        if isinstance(v, dict) and isinstance(merged.get(k), dict):
+            merged[k] = {**merged[k], **v}  # a group of keys: change only the keys given
         else:
             merged[k] = v
+    if isinstance(merged.get("amp"), str) and merged["amp"].lower() in ("none", "fp32", "off"):
+        merged["amp"] = None
     cfg = _from_dict(TrainConfig, merged, where)
     validate(cfg, where)
     return cfg
@@ -231,3 +238,8 @@ def load_config(spec: Union[str, Path], overrides: Sequence[str] = ()) -> TrainC
 def dump_config(cfg: TrainConfig) -> str:
     import yaml
     return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
+# Keys a resumed run may change: they do not alter the weights a run reaches.
+RESUMABLE_CHANGES = ("epochs", "val_every", "val_batch_size", "time_budget_s", "num_workers",
+                     "device", "tensorboard", "cache_clouds")

@@ -63,6 +63,14 @@ class DistContext:
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
 
+    def any_flags(self, *flags: bool):
+        """Each flag true on any process (so every process stops at the same batch)."""
+        if not self.enabled:
+            return flags
+        t = torch.tensor([int(f) for f in flags])
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return tuple(bool(v) for v in t)
+
     def barrier(self) -> None:
         if self.enabled:
             dist.barrier()

@@ -20,6 +20,13 @@ def _autocast(device: torch.device, dtype: Optional[torch.dtype]):
     return torch.autocast(device_type=device.type, dtype=dtype)
 
 
+def _check_gradients(model: nn.Module) -> None:
+    bad = [n for n, p in model.named_parameters() if p.grad is not None
+           and not bool(torch.isfinite(p.grad).all())]
+    if bad:
+        raise FloatingPointError(f"non-finite gradients in {', '.join(bad[:5])}")
+
+
 def _input(chunk) -> SparseTensor:
     return chunk() if callable(chunk) else chunk
 
@@ -56,6 +63,7 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
         if after_backward is not None:
             after_backward()
         if optimizer is not None:
+            _check_gradients(model)
             optimizer.step()
         return stats
     with torch.no_grad(), _autocast(device, amp_dtype):
@@ -87,6 +95,7 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
             scaler.step(optimizer)
             scaler.update()
         else:
+            _check_gradients(model)
             optimizer.step()
     return stats
 

@@ -11,13 +11,15 @@ from collections import Counter
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+import numpy as np
 import torch
 
 from ..atomic import atomic_write_bytes
 from ..data.pnv.tuples import TrainingSet
 from ..models import create_model
 from ..models.checkpoint import atomic_save, save_checkpoint
-from .config import TrainConfig, config_from_dict, config_to_dict, dump_config
+from .config import (RESUMABLE_CHANGES, TrainConfig, config_from_dict, config_to_dict,
+                     dump_config)
 from .data import BatchDataset, CloudSource, to_sparse
 from .distributed import DistContext, local_device
 from .logger import ScalarLog
@@ -54,9 +56,10 @@ class Trainer:
         if cfg.amp == "fp16" and self.device.type != "cuda":
             raise ValueError("amp: fp16 needs a CUDA device; use bf16 on the CPU")
         usable = sum(len(training_set.positives(i)) > 0 for i in range(len(training_set)))
-        if usable < 2:
-            raise ValueError(f"training set: {usable} submap(s) with a positive; at least 2 are "
-                             "needed to form a batch of pairs")
+        if usable < 4:
+            raise ValueError(f"training set: {usable} submap(s) with a positive; at least 4 are "
+                             "needed to form a batch of two pairs")
+        _check_tuples(training_set)
         self.source = CloudSource(self.root, training_set, cache=cfg.cache_clouds)
         torch.manual_seed(cfg.seed)
         self.model = create_model(cfg.model, **cfg.model_options).to(self.device)
@@ -90,6 +93,10 @@ class Trainer:
 
     def save_state(self, path: Optional[Path] = None) -> Path:
         path = path or self.out / "last.pth"
+        bad = [n for n, p in self.model.named_parameters() if not bool(torch.isfinite(p).all())]
+        if bad:
+            raise TrainingError(f"non-finite weights ({', '.join(bad[:5])}); not saved, the last "
+                                f"good checkpoint is kept at {path}")
         if self.dist.is_main:
             atomic_save(self.state(), path)
         return path
@@ -109,11 +116,16 @@ class Trainer:
         if st["model_name"] != self.model.model_name or st["model_config"] != self.model.model_config:
             raise TrainingError(f"{path}: holds model {st['model_name']} {st['model_config']}, but "
                                 f"this run trains {self.model.model_name} {self.model.model_config}")
-        saved = config_from_dict(st["config"], where=f"{path} config")
-        if config_to_dict(saved) != config_to_dict(self.cfg):
-            diff = sorted(k for k, v in config_to_dict(saved).items()
-                          if config_to_dict(self.cfg).get(k) != v)
-            log.warning("resuming %s with a changed config: %s", path, ", ".join(diff))
+        saved = config_to_dict(config_from_dict(st["config"], where=f"{path} config"))
+        now = config_to_dict(self.cfg)
+        changed = sorted(k for k in now if now[k] != saved.get(k))
+        fatal = [k for k in changed if k not in RESUMABLE_CHANGES]
+        if fatal:
+            raise TrainingError(f"{path}: was written with another {', '.join(fatal)} "
+                                f"({', '.join(f'{k}={saved.get(k)!r}' for k in fatal)}); resuming "
+                                "would not continue that run (start a new --out instead)")
+        if changed:
+            log.warning("resuming %s with changed %s", path, ", ".join(changed))
         if st["num_training_submaps"] != len(self.ts):
             raise TrainingError(f"{path}: was trained on {st['num_training_submaps']} submaps, "
                                 f"this training set has {len(self.ts)}")
@@ -133,6 +145,8 @@ class Trainer:
     def _loader(self, epoch: int, batches: List[List[int]], start: int):
         items = []
         for b in range(start, len(batches)):
+            if len(batches[b]) < self.dist.world_size:
+                continue  # a process would get no cloud
             shard = self.sampler.shard(batches[b])
             first = self._shard_offset(batches[b])
             items.append((b, shard, list(range(first, first + len(shard)))))
@@ -140,7 +154,9 @@ class Trainer:
                           self.cfg.seed, epoch)
         return torch.utils.data.DataLoader(
             ds, batch_size=None, shuffle=False, num_workers=self.cfg.num_workers,
-            pin_memory=self.device.type == "cuda", persistent_workers=False)
+            pin_memory=self.device.type == "cuda", persistent_workers=False,
+            worker_init_fn=_ignore_signals,
+            generator=torch.Generator().manual_seed(self.cfg.seed + epoch))
 
     def _train_batch(self, item: Dict, batch: List[int]) -> Optional[Dict[str, float]]:
         pos, neg = batch_masks(self.ts, batch)
@@ -149,8 +165,11 @@ class Trainer:
             log.warning("epoch %d batch %d: no positive pair, skipped", self.epoch, item["batch_no"])
             return None
         coords = item["coords"]
-        chunks = [(lambda c=c: to_sparse(c, self.device))
-                  for c in split(coords, self.cfg.batch_split_size)]
+        parts = split(coords, self.cfg.batch_split_size)
+        if self.cfg.reuse_kernel_maps:  # one tensor a chunk: stage 3 reuses stage 1's kernel maps
+            chunks = [to_sparse(c, self.device) for c in parts]
+        else:  # rebuilt in each stage: memory holds one chunk's maps at a time
+            chunks = [(lambda c=c: to_sparse(c, self.device)) for c in parts]
         offset = self._shard_offset(batch)
         self.model.train()
         stats = multistaged_step(
@@ -204,7 +223,7 @@ class Trainer:
         summary = {"status": status, "epochs": self.epoch, "steps": self.step,
                    "elapsed_s": self.elapsed, "history": self.history,
                    "skipped_batches": self.skipped_batches, "last": str(self.out / "last.pth")}
-        if status == "completed":
+        if status in ("completed", "time budget"):
             summary["model"] = str(self.out / "model.pth")
         return summary
 
@@ -217,6 +236,7 @@ class Trainer:
         from tqdm import tqdm
         cfg = self.cfg
         self._mark = time.perf_counter()
+        status = "completed"
         while self.epoch < cfg.epochs:
             batches = self.sampler.generate(self.epoch)
             loader = self._loader(self.epoch, batches, self.batch)
@@ -251,14 +271,13 @@ class Trainer:
                                          "positive_distance", "negative_distance")}, self.step)
                     bar.set_postfix(loss=f"{stats['loss']:.4f}", ap=f"{stats['ap']:.4f}")
                 bar.update(1)
-                over = cfg.time_budget_s is not None and self.elapsed >= cfg.time_budget_s
-                if self._stop or over:
+                (stop,) = self.dist.any_flags(bool(self._stop))
+                if stop:
                     bar.close()
                     path = self.save_state()
-                    why = f"signal {self._stop}" if self._stop else f"time budget {cfg.time_budget_s} s"
-                    log.warning("stopped by %s at epoch %d batch %d; resumable checkpoint %s",
-                                why, self.epoch + 1, self.batch, path)
-                    return "interrupted" if self._stop else "time budget"
+                    log.warning("stopped by signal %s at epoch %d batch %d; resumable checkpoint "
+                                "%s", self._stop, self.epoch + 1, self.batch, path)
+                    return "interrupted"
             bar.close()
             self.scheduler.step()
             self.epoch += 1
@@ -284,11 +303,37 @@ class Trainer:
             if self.progress:
                 print(_epoch_line(record, cfg.epochs), flush=True)
             self.save_state()
+            if cfg.time_budget_s is not None and self.elapsed >= cfg.time_budget_s:
+                if self.epoch < cfg.epochs:
+                    status = "time budget"
+                    log.warning("time budget of %.0f s reached after epoch %d of %d: the model "
+                                "of this epoch is the final one", cfg.time_budget_s, self.epoch,
+                                cfg.epochs)
+                break
+        self._finish()
+        return status
+
+    def _finish(self) -> None:
+        cfg = self.cfg
         if self.dist.is_main:
             save_checkpoint(self.model, self.out / "model.pth",
                             extra={"config": config_to_dict(cfg), "history": self.history})
             atomic_write_bytes(self.out / "history.json", json.dumps(self.history, indent=1).encode())
-        return "completed"
+
+
+def _ignore_signals(worker_id: int) -> None:  # noqa: ARG001
+    """Data-loading workers leave SIGINT / SIGTERM to the trainer (which checkpoints)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _check_tuples(ts: TrainingSet) -> None:
+    """Every positive must also be a non-negative (else a pair would be both)."""
+    for i in range(len(ts)):
+        extra = np.setdiff1d(ts.positives(i), ts.non_negatives(i))
+        if len(extra):
+            raise ValueError(f"training tuples: element {i} ({ts.paths[i]}) has positive(s) "
+                             f"{extra[:5].tolist()} outside its non-negatives")
 
 
 def _epoch_line(r: Dict, epochs: int) -> str:

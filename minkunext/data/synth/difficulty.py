@@ -62,6 +62,7 @@ def difficulty_report(root: PathLike, area: Area, max_pairs: int = 200, seed: in
                 same.append(overlap_score(cloud(e), cloud(db[i][near])))
                 far.append(overlap_score(cloud(e), cloud(db[i][int(rng.choice(away))])))
     return {"occupancy_ar@1": res["ar@1"], "occupancy_ar@1%": res["ar@1%"],
+            "occupancy_recall_at_n": res["recall_at_n"],
             "same_place_overlap": float(np.mean(same)) if same else float("nan"),
             "far_overlap": float(np.mean(far)) if far else float("nan"), "pairs": len(same),
             "num_queries": res["num_queries"]}
