@@ -194,3 +194,35 @@ def test_gem_gradients_equal_autograd_pow():
     (x.clamp(min=1e-6).pow(p) * g).sum().backward()
     assert torch.allclose(fused[0], x.grad, atol=1e-12) and torch.allclose(fused[1], p.grad, atol=1e-12)
     assert fused[0][0, 0] == 0
+
+
+def test_initialisation_as_released():
+    """Kaiming (fan_out as MinkowskiEngine computes it) only on conv kernels; transposed kernels
+    and biases keep ME's uniform default; BatchNorm 1 / 0."""
+    import math
+
+    import torch
+    from minkunext.models import create_model
+    from minkunext.sparse import Conv3d, ConvTranspose3d
+    torch.manual_seed(0)
+    model = create_model("minkunext")
+    checked = set()
+    for name, m in model.named_modules():
+        if isinstance(m, ConvTranspose3d):
+            bound = 1 / math.sqrt(m.out_channels * m.kernel_volume)
+            w = m.weight.detach()
+            assert float(w.abs().max()) <= bound and abs(float(w.std()) - bound / math.sqrt(3)) < 0.05 * bound
+            checked.add("transposed")
+        elif isinstance(m, Conv3d):
+            fan_out = m.in_channels if m.kernel_volume == 1 else m.kernel_volume * m.out_channels
+            if m.weight.numel() >= 4000:
+                assert abs(float(m.weight.std()) / math.sqrt(2 / fan_out) - 1) < 0.05, name
+                checked.add(f"k{m.kernel_size}")
+            if m.bias is not None:
+                bound = 1 / math.sqrt(m.in_channels * m.kernel_volume)
+                b = m.bias.detach()
+                assert float(b.abs().max()) <= bound and float(b.abs().max()) > 0.5 * bound
+                checked.add("bias")
+        elif isinstance(m, torch.nn.BatchNorm1d):
+            assert torch.all(m.weight == 1) and torch.all(m.bias == 0)
+    assert checked >= {"transposed", "k1", "k2", "k3", "k5", "bias"}, checked

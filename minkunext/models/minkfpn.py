@@ -14,6 +14,7 @@ from torch import nn
 from ..sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU, SparseTensor
 from .blocks import make_block
 from .gem import GeM
+from .init import initialise_
 
 
 class MinkFPN(nn.Module):
@@ -21,7 +22,8 @@ class MinkFPN(nn.Module):
 
     def __init__(self, in_channels: int = 1, descriptor_dim: int = 256,
                  planes: Sequence[int] = (64, 128, 64, 32), layers: Sequence[int] = (1, 1, 1, 1),
-                 num_top_down: int = 2, conv0_kernel: int = 5, block: str = "eca"):
+                 num_top_down: int = 2, conv0_kernel: int = 5, block: str = "eca",
+                 init: str = "released"):
         super().__init__()
         planes, layers = tuple(int(p) for p in planes), tuple(int(n) for n in layers)
         if len(planes) != len(layers):
@@ -48,10 +50,7 @@ class MinkFPN(nn.Module):
         self.conv1x1.append(Conv3d(lateral, descriptor_dim, 1))
         self.relu = ReLU()
         self.pool = GeM()
-        for m in self.modules():
-            if isinstance(m, nn.BatchNorm1d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        initialise_(self, init)
 
     def features(self, x: SparseTensor) -> SparseTensor:
         maps = []

@@ -15,6 +15,7 @@ from torch import nn
 from ..sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU, SparseTensor, cat
 from .blocks import make_block
 from .gem import GeM
+from .init import initialise_
 
 
 class MinkUNeXt(nn.Module):
@@ -30,7 +31,7 @@ class MinkUNeXt(nn.Module):
                  layers: Sequence[int] = (1, 1, 1, 1, 1, 1, 1, 1), init_dim: int = 32,
                  num_skips: int = 3, stem_kernel: int = 5, stem_stride: int = 1,
                  block: str = "minknext", block_options: Optional[Dict[str, Any]] = None,
-                 gem_p: float = 3.0, gem_eps: float = 1e-6):
+                 gem_p: float = 3.0, gem_eps: float = 1e-6, init: str = "released"):
         super().__init__()
         planes, layers = tuple(int(p) for p in planes), tuple(int(n) for n in layers)
         if len(planes) != 8 or len(layers) != 8:
@@ -67,16 +68,12 @@ class MinkUNeXt(nn.Module):
         self.relu = ReLU()
         self.final = Conv3d(dec_in, descriptor_dim, 1, bias=True)
         self.GeM_pool = GeM(gem_p, gem_eps)
+        self.init = init
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Released initialisation: Kaiming normal (fan_out, relu) convs; BN weight 1, bias 0."""
-        for m in self.modules():
-            if isinstance(m, (Conv3d, ConvTranspose3d)):
-                m.reset_parameters()
-            elif isinstance(m, nn.BatchNorm1d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        """The ``init`` scheme: ``released`` (default, as the authors' code) or ``kaiming``."""
+        initialise_(self, self.init)
 
     def features(self, x: SparseTensor) -> SparseTensor:
         """Per-cell features before pooling (at tensor stride 2 with 3 skips)."""

@@ -36,12 +36,22 @@ class _ConvBase(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Kaiming-normal (fan_out, relu), as the released code initialises convolutions."""
-        fan_out = self.kernel_volume * self.out_channels
+        """MinkowskiEngine's default: kernel and bias uniform(-s, s), s = 1 / sqrt(C * k^3) with
+        C = Cin (Cout for a transposed convolution)."""
+        n = (self.out_channels if self.transposed else self.in_channels) * self.kernel_volume
+        bound = 1.0 / math.sqrt(n)
+        with torch.no_grad():
+            self.weight.uniform_(-bound, bound)
+            if self.bias is not None:
+                self.bias.uniform_(-bound, bound)
+
+    def kaiming_init_(self) -> None:
+        """``ME.utils.kaiming_normal_(kernel, mode="fan_out", nonlinearity="relu")`` as the released
+        networks apply it: std sqrt(2 / fan_out), fan_out = k^3 * Cout for a [k^3, Cin, Cout]
+        kernel, but Cin for a k=1 kernel (MinkowskiEngine stores it 2-D as [Cin, Cout])."""
+        fan_out = self.in_channels if self.kernel_volume == 1 else self.kernel_volume * self.out_channels
         with torch.no_grad():
             self.weight.normal_(0.0, math.sqrt(2.0 / fan_out))
-            if self.bias is not None:
-                self.bias.zero_()
 
     def _check_input(self, x: SparseTensor) -> None:
         if not isinstance(x, SparseTensor):

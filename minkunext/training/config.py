@@ -44,11 +44,12 @@ PRESETS: Dict[str, TrainConfig] = {
     "baseline": TrainConfig(),
     "refined": TrainConfig(epochs=500, milestones=(350, 450)),
     # CPU preset for the synthetic demo town: a quarter-width MinkUNeXt, fits the demo's minutes.
-    # Without augmentation: on the demo town it validated at 59.8 % AR@1 after 10 epochs vs
-    # 51.9 % with the released augmentation (batch 64) - in minutes, augmentation costs more
-    # than it regularises.
+    # Measured on the demo town (seed 0, AR@1 after 10 epochs): without augmentation 59.8 % vs
+    # 51.9 % with the released augmentation (batch 64); Kaiming init 59.8 % vs 46.0 % with the
+    # released init. In minutes, both cost more than they give.
     "demo": TrainConfig(
-        model_options=dict(planes=(8, 16, 32, 64, 48, 48, 32, 32), init_dim=8, descriptor_dim=256),
+        model_options=dict(planes=(8, 16, 32, 64, 48, 48, 32, 32), init_dim=8, descriptor_dim=256,
+                           init="kaiming"),
         epochs=25, batch_size=32, batch_split_size=32, milestones=(20,), num_workers=1,
         val_every=5, cache_clouds=True, time_budget_s=540.0,
         augmentation=AugmentationConfig(enabled=False)),
