@@ -197,12 +197,22 @@ def test_resume_gives_the_uninterrupted_result(toy, tmp_path):
     assert (tmp_path / "full" / "scalars.csv").read_text().count("train/loss") == full.step
 
 
+def _set_loss(trainer, ts):
+    """TSAP over the whole training set, embedded in eval mode (no augmentation)."""
+    from minkunext.embedding import embed_clouds
+    emb = embed_clouds(trainer.model, [trainer.source[i] for i in range(len(ts))])
+    pos, neg = batch_masks(ts, list(range(len(ts))))
+    return float(TruncatedSmoothAP()(torch.tensor(emb), pos, neg)[0])
+
+
 def test_training_learns_the_toy_area(toy, tmp_path):
     root, area, ts = toy
-    t = Trainer(_cfg(epochs=6, milestones=(5,), val_every=6), ts, root, tmp_path, progress=False)
-    summary = t.fit()
-    losses = [h["loss"] for h in summary["history"]]
-    assert np.mean(losses[-2:]) < np.mean(losses[:2]) - 0.05, losses
+    t = Trainer(_cfg(epochs=6, milestones=(5,), val_every=0, lr=1e-3), ts, root, tmp_path,
+                progress=False)
+    before = _set_loss(t, ts)
+    t.fit()
+    after = _set_loss(t, ts)
+    assert after < before - 0.05, (before, after)
 
 
 def test_resume_refuses_another_model(toy, tmp_path):
