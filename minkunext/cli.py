@@ -182,8 +182,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
               f"{cfg.epochs} epochs (preset '{args.config}') ...")
         resume = (train_dir / "last.pth").is_file() and prev.is_file() and load_config(prev) == cfg
         summary = Trainer(cfg, ts, out, train_dir, val_areas=[(out, area)]).fit(resume=resume)
-        if summary["status"] != "completed":
-            print(f"training stopped ({summary['status']}); run the demo again to continue")
+        if summary["status"] == "interrupted":
+            print("training interrupted; run the demo again to continue")
             return 130
         history = summary["history"]
     trained = load_pretrained(done)
@@ -274,7 +274,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 0
     print(f"{summary['status']}: {summary['epochs']} epochs, {summary['steps']} steps in "
           f"{summary['elapsed_s']:.0f} s")
-    if summary["status"] == "completed":
+    if "model" in summary:
         print(f"final model {summary['model']} (minkunext evaluate --checkpoint {summary['model']})")
         return 0
     print(f"resumable checkpoint {summary['last']} (run again with --resume)")
