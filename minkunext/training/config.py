@@ -41,8 +41,9 @@ class TrainConfig:
 
 PRESETS: Dict[str, TrainConfig] = {
     # The paper's two protocols (400 / 500 epochs on batches of 2048).
-    "baseline": TrainConfig(),
-    "refined": TrainConfig(epochs=500, milestones=(350, 450)),
+    # Kernel maps rebuilt per chunk: peak memory 2.17x (batch 2048 vs 64) instead of 3.60x.
+    "baseline": TrainConfig(reuse_kernel_maps=False),
+    "refined": TrainConfig(epochs=500, milestones=(350, 450), reuse_kernel_maps=False),
     # CPU preset for the synthetic demo town: a quarter-width MinkUNeXt, fits the demo's minutes.
     # Measured on the demo town (seed 0, AR@1 after 10 epochs): without augmentation 59.8 % vs
     # 51.9 % with the released augmentation (batch 64); Kaiming init 59.8 % vs 46.0 % with the
