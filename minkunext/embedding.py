@@ -38,6 +38,7 @@ def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_si
             for s in starts:
                 x = collate(clouds[s:s + batch_size], quantization_size, device=device, dtype=dtype)
                 out.append(model(x).float().cpu().numpy())
+                x.manager.release()
     finally:
         model.train(was_training)
     dim = getattr(model, "descriptor_dim", 0)

@@ -90,3 +90,28 @@ def test_cat_and_pooling(rng):
     other = random_cells(rng, (20, 0, 5), channels=3)
     with pytest.raises(ValueError, match="same cells"):
         cat(x, other)
+
+
+def test_a_finished_forward_is_freed_without_the_cyclic_collector():
+    """After release(), dropping the tensors frees the manager by reference counting alone."""
+    import gc
+    import weakref
+
+    from minkunext.data.toy import street_batch
+    from minkunext.models import create_model
+    from minkunext.sparse import collate
+    model = create_model("minkunext", planes=(4, 4, 8, 8, 8, 8, 4, 4), init_dim=4, descriptor_dim=8)
+    gc.disable()
+    try:
+        for release in (False, True):
+            x = collate(street_batch(2, 300, seed=0))
+            with torch.no_grad():
+                model(x)
+            ref = weakref.ref(x.manager)
+            if release:
+                x.manager.release()
+            del x
+            assert (ref() is None) == release  # without release, a cycle keeps it alive
+            gc.collect()
+    finally:
+        gc.enable()

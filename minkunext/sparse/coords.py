@@ -104,6 +104,11 @@ class CoordinateManager:
     def new_set(self, coords: torch.Tensor, stride: int) -> CoordinateSet:
         return CoordinateSet(self, coords, stride)
 
+    def release(self) -> None:
+        """Drop every cached set and kernel map. Sets point back at their manager, so without
+        this a finished forward pass is freed only by Python's cyclic garbage collector."""
+        self.cache.clear()
+
     def cached(self, key: Hashable, build):
         """Return ``cache[key]``, building it once with ``build()``."""
         value = self.cache.get(key)

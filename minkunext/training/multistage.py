@@ -31,6 +31,12 @@ def _input(chunk) -> SparseTensor:
     return chunk() if callable(chunk) else chunk
 
 
+def _done(chunk, x: SparseTensor) -> None:
+    """Free the kernel maps of a chunk built for one stage (kept ones are freed at the end)."""
+    if callable(chunk):
+        x.manager.release()
+
+
 def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask: torch.Tensor,
                      negatives_mask: torch.Tensor, optimizer: Optional[torch.optim.Optimizer] = None,
                      amp_dtype: Optional[torch.dtype] = None, scaler=None,
@@ -55,7 +61,9 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
         if optimizer is not None:
             optimizer.zero_grad(set_to_none=True)
         with _autocast(device, amp_dtype):
-            y = model(_input(chunks[0])).float()
+            x = _input(chunks[0])
+            y = model(x).float()
+        x.manager.release()
         loss, stats = loss_fn(y, positives_mask, negatives_mask)
         if not torch.isfinite(loss.detach()):
             raise FloatingPointError(f"non-finite loss {loss.item()} (statistics {stats})")
@@ -66,8 +74,13 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
             _check_gradients(model)
             optimizer.step()
         return stats
+    parts = []
     with torch.no_grad(), _autocast(device, amp_dtype):
-        local = torch.cat([model(_input(c)).float() for c in chunks])
+        for c in chunks:
+            x = _input(c)
+            parts.append(model(x).float())
+            _done(c, x)
+    local = torch.cat(parts)
     embeddings = gather(local) if gather is not None else local
     embeddings = embeddings.detach().requires_grad_(True)
     with torch.enable_grad():
@@ -82,11 +95,13 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
     row = 0
     for c in chunks:
         with _autocast(device, amp_dtype):
-            y = model(_input(c)).float()
+            x = _input(c)
+            y = model(x).float()
         g = grad[row:row + y.shape[0]]
         if scaler is not None:
             g = scaler.scale(g)
         y.backward(g)
+        x.manager.release()
         row += y.shape[0]
     if after_backward is not None:
         after_backward()
