@@ -174,13 +174,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     done = train_dir / "model.pth"
     prev = train_dir / "config.yaml"
     ts = area_training_tuples(out, area)
-    if done.is_file() and prev.is_file() and load_config(prev) == cfg:
+    same_config = prev.is_file() and load_config(prev) == cfg
+    if done.is_file() and same_config:
         print(f"[3/4] using the model already trained in {train_dir} (delete it to retrain)")
         history = json.loads((train_dir / "history.json").read_text())
     else:
         print(f"[3/4] training {cfg.model} {cfg.model_options or ''} on {len(ts)} training submaps, "
               f"{cfg.epochs} epochs (preset '{args.config}') ...")
-        resume = (train_dir / "last.pth").is_file() and prev.is_file() and load_config(prev) == cfg
+        resume = (train_dir / "last.pth").is_file() and same_config
         summary = Trainer(cfg, ts, out, train_dir, val_areas=[(out, area)]).fit(resume=resume)
         if summary["status"] == "interrupted":
             print("training interrupted; run the demo again to continue")

@@ -58,7 +58,7 @@ def prepare_clouds(source: CloudSource, indices: Sequence[int], positions: Seque
 
 class BatchDataset(torch.utils.data.Dataset):
     """Item b: this process's share of global batch b of an epoch, augmented and quantised:
-    ``{"batch_no", "indices" [n], "coords": list of int [M_i, 3]}``."""
+    ``{"batch_no", "coords": list of int [M_i, 3]}``."""
 
     def __init__(self, source: CloudSource, batches: Sequence[Tuple[int, Sequence[int], Sequence[int]]],
                  aug: Optional[AugmentationConfig], quantization_size: float, seed: int, epoch: int):
@@ -73,7 +73,7 @@ class BatchDataset(torch.utils.data.Dataset):
         clouds = prepare_clouds(self.source, indices, positions, self.aug, self.seed, self.epoch,
                                 batch_no)
         coords = [quantize(c, self.q)[0] for c in clouds]
-        return {"batch_no": batch_no, "indices": torch.as_tensor(list(indices)), "coords": coords}
+        return {"batch_no": batch_no, "coords": coords}
 
 
 def to_sparse(coords: Sequence[torch.Tensor], device: torch.device) -> SparseTensor:

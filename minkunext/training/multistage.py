@@ -10,7 +10,6 @@ from torch import nn
 
 from ..sparse import SparseTensor
 
-ChunkSource = Callable[[], SparseTensor]
 Gather = Callable[[torch.Tensor], torch.Tensor]
 
 
@@ -27,12 +26,34 @@ def _check_gradients(model: nn.Module) -> None:
         raise FloatingPointError(f"non-finite gradients in {', '.join(bad[:5])}")
 
 
+def _checked_loss(loss_fn, embeddings: torch.Tensor, positives_mask: torch.Tensor,
+                  negatives_mask: torch.Tensor):
+    loss, stats = loss_fn(embeddings, positives_mask, negatives_mask)
+    if not torch.isfinite(loss.detach()):
+        raise FloatingPointError(f"non-finite loss {loss.item()} (statistics {stats})")
+    return loss, stats
+
+
+def _step(model: nn.Module, optimizer, scaler, after_backward) -> None:
+    """The end of a step: ``after_backward``, then the optimiser step on finite gradients."""
+    if after_backward is not None:
+        after_backward()
+    if optimizer is None:
+        return
+    if scaler is not None:  # the scaler skips steps with non-finite gradients itself
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        _check_gradients(model)
+        optimizer.step()
+
+
 def _input(chunk) -> SparseTensor:
     return chunk() if callable(chunk) else chunk
 
 
 def _done(chunk, x: SparseTensor) -> None:
-    """Free the kernel maps of a chunk built for one stage (kept ones are freed at the end)."""
+    """Free the kernel maps of a chunk built for one stage (kept ones are freed after stage 3)."""
     if callable(chunk):
         x.manager.release()
 
@@ -41,7 +62,6 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
                      negatives_mask: torch.Tensor, optimizer: Optional[torch.optim.Optimizer] = None,
                      amp_dtype: Optional[torch.dtype] = None, scaler=None,
                      gather: Optional[Gather] = None, local_offset: int = 0,
-                     grad_scale: float = 1.0,
                      after_backward: Optional[Callable[[], None]] = None) -> Dict[str, float]:
     """(1) embed every chunk without gradients (the model in its current mode), (2) the loss on
     all embeddings and its gradient w.r.t. them, (3) embed each chunk again with gradients and
@@ -49,8 +69,7 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
 
     ``chunks``: SparseTensors or callables returning one (called once per stage). Distributed:
     ``gather`` turns this process's embeddings into the global batch's, ``local_offset`` is where
-    this process's rows start in it, ``grad_scale`` multiplies the backpropagated gradient and
-    ``after_backward`` runs before the step (e.g. an all-reduce of the parameter gradients).
+    this process's rows start in it and ``after_backward`` runs before the step (e.g. an all-reduce of the parameter gradients).
     Returns the loss statistics; raises FloatingPointError on a non-finite loss (no step taken).
     """
     if not chunks:
@@ -64,15 +83,9 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
             x = _input(chunks[0])
             y = model(x).float()
         x.manager.release()
-        loss, stats = loss_fn(y, positives_mask, negatives_mask)
-        if not torch.isfinite(loss.detach()):
-            raise FloatingPointError(f"non-finite loss {loss.item()} (statistics {stats})")
-        (loss * grad_scale).backward()
-        if after_backward is not None:
-            after_backward()
-        if optimizer is not None:
-            _check_gradients(model)
-            optimizer.step()
+        loss, stats = _checked_loss(loss_fn, y, positives_mask, negatives_mask)
+        loss.backward()
+        _step(model, optimizer, None, after_backward)
         return stats
     parts = []
     with torch.no_grad(), _autocast(device, amp_dtype):
@@ -84,11 +97,9 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
     embeddings = gather(local) if gather is not None else local
     embeddings = embeddings.detach().requires_grad_(True)
     with torch.enable_grad():
-        loss, stats = loss_fn(embeddings, positives_mask, negatives_mask)
-        if not torch.isfinite(loss.detach()):
-            raise FloatingPointError(f"non-finite loss {loss.item()} (statistics {stats})")
+        loss, stats = _checked_loss(loss_fn, embeddings, positives_mask, negatives_mask)
         loss.backward()
-    grad = embeddings.grad[local_offset:local_offset + local.shape[0]] * grad_scale
+    grad = embeddings.grad[local_offset:local_offset + local.shape[0]]
     del embeddings, loss
     if optimizer is not None:
         optimizer.zero_grad(set_to_none=True)
@@ -103,15 +114,7 @@ def multistaged_step(model: nn.Module, chunks: Sequence, loss_fn, positives_mask
         y.backward(g)
         x.manager.release()
         row += y.shape[0]
-    if after_backward is not None:
-        after_backward()
-    if optimizer is not None:
-        if scaler is not None:
-            scaler.step(optimizer)
-            scaler.update()
-        else:
-            _check_gradients(model)
-            optimizer.step()
+    _step(model, optimizer, scaler, after_backward)
     return stats
 
 

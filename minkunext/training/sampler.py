@@ -68,10 +68,16 @@ class PairBatchSampler:
         self.num_skipped = skipped
         return batches
 
+    def shard_bounds(self, n: int) -> Tuple[int, int]:
+        """[start, end) of this rank's contiguous share of a global batch of ``n`` (shares differ
+        by at most one)."""
+        bounds = np.linspace(0, n, self.world_size + 1).round().astype(int)
+        return int(bounds[self.rank]), int(bounds[self.rank + 1])
+
     def shard(self, batch: Sequence[int]) -> List[int]:
-        """This rank's contiguous slice of a global batch (sizes differ by at most one)."""
-        bounds = np.linspace(0, len(batch), self.world_size + 1).round().astype(int)
-        return list(batch[bounds[self.rank]:bounds[self.rank + 1]])
+        """This rank's slice of a global batch (see :meth:`shard_bounds`)."""
+        start, end = self.shard_bounds(len(batch))
+        return list(batch[start:end])
 
     def __iter__(self) -> Iterator[List[int]]:
         for batch in self.generate():

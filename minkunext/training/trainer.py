@@ -147,9 +147,8 @@ class Trainer:
         for b in range(start, len(batches)):
             if len(batches[b]) < self.dist.world_size:
                 continue  # a process would get no cloud
-            shard = self.sampler.shard(batches[b])
-            first = self._shard_offset(batches[b])
-            items.append((b, shard, list(range(first, first + len(shard)))))
+            start, end = self.sampler.shard_bounds(len(batches[b]))
+            items.append((b, batches[b][start:end], list(range(start, end))))
         ds = BatchDataset(self.source, items, self.cfg.augmentation, self.cfg.quantization_size,
                           self.cfg.seed, epoch)
         return torch.utils.data.DataLoader(
@@ -170,7 +169,7 @@ class Trainer:
             chunks = [to_sparse(c, self.device) for c in parts]
         else:  # rebuilt in each stage: memory holds one chunk's maps at a time
             chunks = [(lambda c=c: to_sparse(c, self.device)) for c in parts]
-        offset = self._shard_offset(batch)
+        offset, _ = self.sampler.shard_bounds(len(batch))
         self.model.train()
         stats = multistaged_step(
             self.model, chunks, self.loss_fn, pos, neg, self.optimizer,
@@ -179,11 +178,6 @@ class Trainer:
             after_backward=(lambda: self.dist.sum_gradients(self.model)) if self.dist.enabled else None)
         self.dist.broadcast_buffers(self.model)
         return stats
-
-    def _shard_offset(self, batch: List[int]) -> int:
-        import numpy as np
-        bounds = np.linspace(0, len(batch), self.dist.world_size + 1).round().astype(int)
-        return int(bounds[self.dist.rank])
 
     def validate(self) -> Dict[str, Dict[str, float]]:
         """AR@1 / AR@1% of the current model on every validation area."""
