@@ -35,7 +35,7 @@ def test_peer_parameter_counts(name, low, high):
     assert low <= numel(create_model(name)) <= high
 
 
-@pytest.mark.parametrize("name", list_models())
+@pytest.mark.parametrize("name", [n for n in list_models() if "baseline" not in model_entry(n).tags])
 def test_every_model_forward_backward(name):
     torch.manual_seed(0)
     model = create_model(name, **small_overrides(name))

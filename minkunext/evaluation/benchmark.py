@@ -65,7 +65,9 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
     dim = desc.shape[1]
     db_desc = [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(len(d), dim) for d in db_sets]
     q_desc = [desc[[row[q[k]["query"]] for k in sorted(q)]].reshape(len(q), dim) for q in q_sets]
-    result = evaluate_descriptors(db_sets, q_sets, db_desc, q_desc)
+    hook = getattr(model, "retrieval_search", None)  # re-rank hook (e.g. Scan Context's)
+    result = evaluate_descriptors(db_sets, q_sets, db_desc, q_desc,
+                                  **({"search": hook} if hook is not None else {}))
     result["area"] = area.name
     result["skipped"] = skipped
     result["num_submaps"] = len(good)

@@ -9,6 +9,7 @@ from torch import nn
 
 from .minkfpn import MinkFPN
 from .minkunext import MinkUNeXt
+from .scan_context import ScanContext
 
 
 @dataclass(frozen=True)
@@ -123,3 +124,8 @@ register(ModelEntry("minkloc3d", MinkFPN,
                          block="basic", descriptor_dim=256),
                     "MinkLoc3D: FPN of basic blocks, GeM, 256-d", published_params=1_060_000,
                     tags=("peer",)))
+register(ModelEntry("scan_context", ScanContext,
+                    dict(rings=20, sectors=60, max_radius=1.0, quantization_size=0.01,
+                         num_candidates=50),
+                    "Scan Context (training-free baseline): ring key + 20x60 polar height grid",
+                    tags=("baseline",)))
