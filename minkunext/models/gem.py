@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from ..sparse import SparseTensor, global_avg_pool
-from ..sparse.functional import autocast_dtype
+from ..sparse.nn import batch_counts
 
 
 class _ClampPow(torch.autograd.Function):
@@ -36,7 +36,8 @@ class _ClampPow(torch.autograd.Function):
 class GeM(nn.Module):
     """``(mean over cells of clamp(x, eps)^p)^(1/p)`` per batch item, ``p`` learnable (initial 3).
 
-    Under ``torch.autocast`` it computes in fp32 and returns fp32 descriptors."""
+    x^p and its mean are computed in fp32 for fp16 / bf16 features (x^3 overflows fp16 past
+    about 40), with or without ``torch.autocast``: descriptors are fp32 (float64 stays float64)."""
 
     def __init__(self, p: float = 3.0, eps: float = 1e-6):
         super().__init__()
@@ -44,16 +45,16 @@ class GeM(nn.Module):
         self.eps = eps
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
-        counts = torch.bincount(x.coords[:, 0], minlength=x.batch_size)[: x.batch_size]
+        counts = batch_counts(x)
         if bool((counts == 0).any()):
             empty = (counts == 0).nonzero().flatten().tolist()
             raise ValueError(f"batch items {empty} have no cells: a descriptor of nothing is "
                              "undefined (drop empty clouds before embedding)")
         feats = x.feats
-        if feats.dtype != torch.float32 and autocast_dtype(feats) is not None:
-            feats = feats.float()  # autocast: x^p and its mean in fp32
+        if feats.dtype in (torch.float16, torch.bfloat16):
+            feats = feats.float()
         if torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad):
-            p = self.p
+            p = self.p.to(feats.dtype)  # a bf16 model's p, raised in fp32 too
             powered = _ClampPow.apply(feats, p, self.eps)
         else:  # inference: a Python exponent, in place (x^3 as two multiplications)
             p = float(self.p)

@@ -7,6 +7,8 @@ sums and concatenations stay in the low precision; pooling returns fp32.
 """
 from __future__ import annotations
 
+from typing import List
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -67,28 +69,42 @@ def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:
     return a.replace(torch.cat([a.feats, b.feats], 1))
 
 
-def _batch_counts(x: SparseTensor) -> torch.Tensor:
+def batch_counts(x: SparseTensor) -> torch.Tensor:
+    """Number of cells of each batch item [batch_size] (int64)."""
     return torch.bincount(x.coords[:, 0], minlength=x.batch_size)[: x.batch_size]
+
+
+def batch_segments(x: SparseTensor, feats: torch.Tensor) -> List[torch.Tensor]:
+    """``feats`` (rows of ``x``'s cells) split into one contiguous block per batch item.
+
+    Rows already grouped by batch item (collate's and every derived set's order) are split as they
+    are; otherwise a stable sort by batch index groups them first, keeping each item's row order.
+    Reductions over these blocks are deterministic on every device, unlike a scatter-add.
+    """
+    b = x.coords[:, 0]
+    if b.numel() > 1 and not bool((b[1:] >= b[:-1]).all()):
+        feats = feats.index_select(0, torch.argsort(b, stable=True))
+    return list(torch.split(feats, batch_counts(x).tolist()))
 
 
 def global_avg_pool(x: SparseTensor) -> torch.Tensor:
     """Mean of the features of each batch item -> [batch_size, C] (zeros for an empty item;
-    summed in fp32 and returned in fp32 under autocast)."""
-    b = x.coords[:, 0]
+    summed in fp32 and returned in fp32 under autocast). Deterministic: one reduction per item."""
     feats = _fp32(x.feats)
-    total = feats.new_zeros(x.batch_size, x.num_channels).index_add(0, b, feats)
-    counts = _batch_counts(x).clamp(min=1).to(feats.dtype)
-    return total / counts[:, None]
+    if x.batch_size == 0:
+        return feats.new_zeros(0, x.num_channels)
+    means = [seg.sum(0) / max(seg.shape[0], 1) for seg in batch_segments(x, feats)]
+    return torch.stack(means)
 
 
 def global_max_pool(x: SparseTensor) -> torch.Tensor:
     """Max of the features of each batch item -> [batch_size, C] (zeros for an empty item;
     returned in fp32 under autocast)."""
-    b = x.coords[:, 0]
-    idx = b[:, None].expand_as(x.feats)
-    out = x.feats.new_zeros(x.batch_size, x.num_channels)
-    out = out.scatter_reduce(0, idx, x.feats, "amax", include_self=False)
-    return _fp32(out)  # a max is exact in any precision
+    if x.batch_size == 0:
+        return _fp32(x.feats).new_zeros(0, x.num_channels)
+    out = [seg.amax(0) if seg.shape[0] else seg.new_zeros(x.num_channels)
+           for seg in batch_segments(x, x.feats)]
+    return _fp32(torch.stack(out))  # a max is exact in any precision
 
 
 class GlobalAvgPool(nn.Module):
