@@ -42,4 +42,10 @@ def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_si
     finally:
         model.train(was_training)
     dim = getattr(model, "descriptor_dim", 0)
-    return np.concatenate(out) if out else np.zeros((0, dim), dtype=np.float32)
+    desc = np.concatenate(out) if out else np.zeros((0, dim), dtype=np.float32)
+    bad = np.nonzero(~np.isfinite(desc).all(axis=1))[0] if desc.size else []
+    if len(bad):
+        raise ValueError(f"clouds{list(map(int, bad[:10]))}{' ...' if len(bad) > 10 else ''}: "
+                         f"{len(bad)} descriptor(s) with NaN or Inf (broken weights or input); "
+                         "nothing returned")
+    return desc

@@ -8,6 +8,7 @@ from typing import Tuple, Union
 import numpy as np
 
 from ..atomic import atomic_write_bytes
+from .checks import check_descriptors, check_float32_range, positive_int
 
 
 class DescriptorIndex:
@@ -20,6 +21,13 @@ class DescriptorIndex:
         import faiss
         if kind not in ("flat", "ivfpq"):
             raise ValueError(f"kind: expected 'flat' or 'ivfpq', got {kind!r}")
+        dim, nprobe = positive_int(dim, "dim"), positive_int(nprobe, "nprobe")
+        if kind == "ivfpq":
+            nlist, m, nbits = positive_int(nlist, "nlist"), positive_int(m, "m"), positive_int(
+                nbits, "nbits")
+            if nbits > 16:
+                raise ValueError(f"nbits: expected 1..16 bits per sub-vector code, got {nbits}")
+        self.nlist, self.nbits = int(nlist), int(nbits)
         if kind == "ivfpq" and dim % m:
             raise ValueError(f"m: {m} does not divide the descriptor size {dim}")
         self.dim, self.kind, self.nprobe = int(dim), kind, int(nprobe)
@@ -30,22 +38,38 @@ class DescriptorIndex:
             self.index = faiss.IndexIVFPQ(self.quantizer, self.dim, int(nlist), int(m), int(nbits))
 
     def add(self, descriptors: np.ndarray) -> "DescriptorIndex":
-        x = np.ascontiguousarray(descriptors, dtype=np.float32)
-        if x.ndim != 2 or x.shape[1] != self.dim:
-            raise ValueError(f"descriptors: expected [N, {self.dim}], got {x.shape}")
+        a = check_descriptors(descriptors, "descriptors", self.dim)
+        check_float32_range(a, "descriptors")
+        x = np.ascontiguousarray(a, dtype=np.float32)
         if not self.index.is_trained:
+            need = max(getattr(self, "nlist", 1), 2 ** getattr(self, "nbits", 0))
+            if len(x) < need:
+                raise ValueError(f"descriptors: {len(x)} rows cannot train an IVF-PQ index with "
+                                 f"nlist {self.nlist} and nbits {self.nbits} (needs at least "
+                                 f"{need}); lower nlist / nbits or use kind='flat'")
             self.index.train(x)
         self.index.add(x)
         return self
 
     def search(self, queries: np.ndarray, k: int) -> Tuple[np.ndarray, np.ndarray]:
-        """(squared L2 distances, indices) [len(queries), k]."""
-        q = np.ascontiguousarray(queries, dtype=np.float32)
-        if q.ndim != 2 or q.shape[1] != self.dim:
-            raise ValueError(f"queries: expected [M, {self.dim}], got {q.shape}")
+        """(squared L2 distances, indices) [len(queries), k]; every index is a row of the
+        index (ValueError instead of FAISS's -1 'no result')."""
+        k = positive_int(k, "k")
+        if k > len(self):
+            raise ValueError(f"k: {k} neighbours asked of an index holding {len(self)} "
+                             "descriptors")
+        a = check_descriptors(queries, "queries", self.dim)
+        check_float32_range(a, "queries")
+        q = np.ascontiguousarray(a, dtype=np.float32)
         if self.kind == "ivfpq":
-            self.index.nprobe = self.nprobe
-        return self.index.search(q, int(k))
+            self.index.nprobe = positive_int(self.nprobe, "nprobe")
+        dist, idx = self.index.search(q, k)
+        if (idx < 0).any():
+            row = int(np.nonzero((idx < 0).any(axis=1))[0][0])
+            raise ValueError(f"nprobe: the {self.nprobe} inverted list(s) visited hold fewer "
+                             f"than k={k} descriptors for query row {row}; raise nprobe or "
+                             "lower k")
+        return dist, idx
 
     def __len__(self) -> int:
         return int(self.index.ntotal)
@@ -70,6 +94,6 @@ class DescriptorIndex:
         except RuntimeError as e:
             raise ValueError(f"{path}: not a FAISS index ({e})") from None
         obj = cls.__new__(cls)
-        obj.index, obj.dim, obj.nprobe = index, index.d, nprobe
+        obj.index, obj.dim, obj.nprobe = index, index.d, positive_int(nprobe, "nprobe")
         obj.kind = "ivfpq" if "IVF" in type(index).__name__ else "flat"
         return obj

@@ -5,6 +5,8 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
+from .checks import check_evaluation_inputs, checked_indices, positive_int
+
 
 def _search(database: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
     """Indices [len(queries), k] of the k nearest database rows (exact L2)."""
@@ -32,13 +34,9 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
     if not (len(query_sets) == len(database_descriptors) == len(query_descriptors) == n_runs):
         raise ValueError("evaluate_descriptors: database_sets, query_sets and both descriptor "
                          "lists must have one entry per run")
-    for r in range(n_runs):
-        if len(database_descriptors[r]) != len(database_sets[r]):
-            raise ValueError(f"database_descriptors[{r}]: {len(database_descriptors[r])} rows for "
-                             f"{len(database_sets[r])} database entries")
-        if len(query_descriptors[r]) != len(query_sets[r]):
-            raise ValueError(f"query_descriptors[{r}]: {len(query_descriptors[r])} rows for "
-                             f"{len(query_sets[r])} queries")
+    num_neighbours = positive_int(num_neighbours, "num_neighbours")
+    database_descriptors, query_descriptors = check_evaluation_inputs(
+        database_sets, query_sets, database_descriptors, query_descriptors)
     recalls: List[np.ndarray] = []
     one_percent: List[float] = []
     num_queries = 0
@@ -57,7 +55,7 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
             if not use:
                 continue
             qd = np.asarray(query_descriptors[j])[use]
-            idx = search(db, qd, k)
+            idx = checked_indices(search(db, qd, k), len(use), k, len(db), i, j)
             hits = np.zeros(num_neighbours)
             pct = 0
             for row, n in zip(idx, use):

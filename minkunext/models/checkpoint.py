@@ -124,6 +124,11 @@ def check_and_load(model: nn.Module, sd: Mapping[str, torch.Tensor], where: str)
                 parts.append(f"{label} ({len(items)}): " + ", ".join(items[:20])
                              + (" ..." if len(items) > 20 else ""))
         raise CheckpointError(f"{where}: checkpoint does not fit the model; " + "; ".join(parts))
+    bad = sorted(k for k, v in sd.items()
+                 if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if bad:
+        raise CheckpointError(f"{where}: {len(bad)} tensor(s) with NaN or Inf: "
+                              + ", ".join(bad[:10]) + (" ..." if len(bad) > 10 else ""))
     model.load_state_dict(dict(sd), strict=True)
 
 
