@@ -1,0 +1,306 @@
+"""Recordings as users have them: ROS1 ``.bag``, ROS2 bag folders, ``.mcap`` and ``.db3`` files,
+read with ``rosbags`` (no ROS install; the ``ros`` extra). ``sensor_msgs/PointCloud2`` scans are
+decoded by field name (any padding, point step, row step, endianness), poses come from an optional
+``PoseStamped`` / ``Odometry`` topic, or from LiDAR odometry (``kiss-icp``, the ``odometry`` extra)
+when the recording has none, so that a map can still be built."""
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from .pnv.layout import Locations, PathLike
+from .submaps import SubmapOptions, build_submaps
+
+log = logging.getLogger(__name__)
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry",
+              "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TransformStamped")
+# sensor_msgs/PointField datatypes -> numpy scalar kinds (byte order added per message)
+_POINTFIELD = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def _rosbags():
+    try:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:
+        raise ImportError("reading ROS bags / MCAP needs 'rosbags' "
+                          "(pip install 'minkunext[ros]')") from None
+    return AnyReader, Stores, get_typestore
+
+
+@dataclass
+class Recording:
+    """Scans of one recording: ``timestamps`` [N] (seconds), ``scans`` (float64 [Mi, 3|4]) and
+    ``poses`` [N, 4, 4] (sensor or body to world) or None when the recording has no pose topic."""
+    timestamps: np.ndarray
+    scans: List[np.ndarray]
+    poses: Optional[np.ndarray]
+
+
+def _open(path: PathLike):
+    """An opened rosbags ``AnyReader`` over a ``.bag``, a ROS2 bag folder, ``.mcap`` or ``.db3``."""
+    AnyReader, Stores, get_typestore = _rosbags()
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: recording not found")
+    if path.is_file() and path.suffix.lower() not in (".bag", ".mcap", ".db3"):
+        raise ValueError(f"{path}: unknown recording format {path.suffix!r} "
+                         "(.bag, .mcap, .db3 or a ROS2 bag folder)")
+    store = Stores.ROS1_NOETIC if path.suffix.lower() == ".bag" else Stores.ROS2_HUMBLE
+    reader = AnyReader([path], default_typestore=get_typestore(store))
+    try:
+        reader.open()
+    except Exception as e:  # noqa: BLE001 - rosbags raises its own error types
+        raise ValueError(f"{path}: unreadable recording ({e})") from None
+    return reader
+
+
+def recording_topics(path: PathLike) -> dict:
+    """Topic name -> message type of every topic in the recording."""
+    reader = _open(path)
+    try:
+        return {c.topic: c.msgtype for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def _connections(reader, path: PathLike, topic: str, types: Sequence[str]):
+    conns = [c for c in reader.connections if c.topic == topic]
+    if not conns:
+        have = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
+        raise ValueError(f"{path}: no topic {topic!r} in the recording (topics: {have})")
+    bad = [c.msgtype for c in conns if c.msgtype not in types]
+    if bad:
+        raise ValueError(f"{path}: topic {topic!r} is {bad[0]}, expected one of {list(types)}")
+    return conns
+
+
+def _stamp(msg, bag_ns: int) -> float:
+    """The header stamp in seconds, or the bag's receive time when the header has none."""
+    header = getattr(msg, "header", None)
+    if header is not None:
+        s = header.stamp.sec + header.stamp.nanosec * 1e-9
+        if s > 0:
+            return float(s)
+    return bag_ns * 1e-9
+
+
+def pointcloud2_to_array(msg, topic: str = "PointCloud2") -> np.ndarray:
+    """A ``sensor_msgs/PointCloud2`` -> float64 [N, 3] or [N, 4] (x, y, z[, intensity]), fields
+    found by name whatever the layout; points with a non-finite coordinate are dropped."""
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in ("x", "y", "z") if n not in fields]
+    if missing:
+        raise ValueError(f"{topic}: PointCloud2 lacks field(s) {missing} "
+                         f"(has {sorted(fields)})")
+    names = ["x", "y", "z"] + (["intensity"] if "intensity" in fields else [])
+    order = ">" if msg.is_bigendian else "<"
+    formats = []
+    for n in names:
+        kind = _POINTFIELD.get(int(fields[n].datatype))
+        if kind is None:
+            raise ValueError(f"{topic}: field {n!r} has unknown PointField datatype "
+                             f"{fields[n].datatype}")
+        formats.append(order + kind)
+    step, width, height = int(msg.point_step), int(msg.width), int(msg.height)
+    offsets = [int(fields[n].offset) for n in names]
+    if any(o + np.dtype(f).itemsize > step for o, f in zip(offsets, formats)):
+        raise ValueError(f"{topic}: a field lies outside point_step {step}")
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    data = np.asarray(msg.data, dtype=np.uint8).ravel()
+    row = int(msg.row_step) or width * step
+    if row < width * step or len(data) < row * (height - 1) + width * step:
+        raise ValueError(f"{topic}: {len(data)} data bytes for {height} x {width} points of "
+                         f"{step} bytes (row_step {row})")
+    if height > 1 and row != width * step:  # padded rows: keep the points of each row
+        data = np.concatenate([data[r * row: r * row + width * step] for r in range(height)])
+    rec = np.frombuffer(data[: height * width * step].tobytes(), dtype=dtype)
+    pts = np.stack([rec[n].astype(np.float64) for n in names], axis=1)
+    return pts[np.isfinite(pts[:, :3]).all(axis=1)]
+
+
+def iter_scans(path: PathLike, topic: str) -> Iterator[Tuple[float, np.ndarray]]:
+    """(time in seconds, points [N, 3|4]) of every PointCloud2 message on ``topic``, in bag order."""
+    reader = _open(path)
+    try:
+        conns = _connections(reader, path, topic, (POINTCLOUD2,))
+        for conn, t, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            yield _stamp(msg, t), pointcloud2_to_array(msg, f"{path}: topic {topic!r}")
+    finally:
+        reader.close()
+
+
+def _pose_matrix(position, orientation) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+    q = [orientation.x, orientation.y, orientation.z, orientation.w]
+    if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
+        raise ValueError("pose with an invalid quaternion")
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_quat(q).as_matrix()
+    m[:3, 3] = [position.x, position.y, position.z]
+    return m
+
+
+def read_pose_topic(path: PathLike, topic: str) -> Tuple[np.ndarray, np.ndarray]:
+    """(times [M] in seconds, poses [M, 4, 4]) from a PoseStamped / Odometry /
+    PoseWithCovarianceStamped / TransformStamped topic, sorted by time."""
+    reader = _open(path)
+    times, poses = [], []
+    try:
+        conns = _connections(reader, path, topic, POSE_TYPES)
+        for conn, t, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.msgtype.endswith("TransformStamped"):
+                pos, rot = msg.transform.translation, msg.transform.rotation
+            else:
+                pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+                pos, rot = pose.position, pose.orientation
+            try:
+                poses.append(_pose_matrix(pos, rot))
+            except ValueError as e:
+                raise ValueError(f"{path}: topic {topic!r}: {e}") from None
+            times.append(_stamp(msg, t))
+    finally:
+        reader.close()
+    if not times:
+        raise ValueError(f"{path}: topic {topic!r} has no messages")
+    order = np.argsort(times, kind="stable")
+    return np.asarray(times)[order], np.asarray(poses)[order]
+
+
+def interpolate_poses(query: np.ndarray, times: np.ndarray, poses: np.ndarray,
+                      max_gap: float = 0.5) -> Tuple[np.ndarray, np.ndarray]:
+    """Poses at ``query`` times (linear in translation, slerp in rotation) and a mask of the
+    query times covered: inside the pose times, at most ``max_gap`` s from a pose."""
+    from scipy.spatial.transform import Rotation, Slerp
+    query = np.asarray(query, float)
+    times, keep = np.unique(np.asarray(times, float), return_index=True)
+    poses = np.asarray(poses, float)[keep]
+    out = np.tile(np.eye(4), (len(query), 1, 1))
+    if len(times) == 1:
+        ok = np.abs(query - times[0]) <= max_gap
+        out[ok] = poses[0]
+        return out, ok
+    j = np.clip(np.searchsorted(times, query), 1, len(times) - 1)
+    gap = np.minimum(np.abs(query - times[j - 1]), np.abs(times[j] - query))
+    ok = (query >= times[0] - 1e-9) & (query <= times[-1] + 1e-9) & (gap <= max_gap)
+    if ok.any():
+        q = np.clip(query[ok], times[0], times[-1])
+        out[ok, :3, :3] = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))(q).as_matrix()
+        for k in range(3):
+            out[ok, k, 3] = np.interp(q, times, poses[:, k, 3])
+    return out, ok
+
+
+class Odometry:
+    """LiDAR odometry with KISS-ICP: feed scans in order, read each scan's pose [4, 4]."""
+
+    def __init__(self, max_range: float = 100.0, min_range: float = 0.0,
+                 voxel_size: Optional[float] = None):
+        try:
+            from kiss_icp.config import load_config
+            from kiss_icp.kiss_icp import KissICP
+        except ImportError:
+            raise ImportError("poses from LiDAR odometry need 'kiss-icp' "
+                              "(pip install 'minkunext[odometry]')") from None
+        config = load_config(None)
+        config.data.max_range, config.data.min_range = float(max_range), float(min_range)
+        config.data.deskew = False  # PointCloud2 per-point times are not read
+        config.mapping.voxel_size = float(voxel_size or max_range / 100.0)
+        config.registration.max_num_threads = 1
+        self._icp = KissICP(config)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """Pose of this scan (sensor to the first scan's frame)."""
+        xyz = np.ascontiguousarray(np.asarray(points, np.float64)[:, :3])
+        self._icp.register_frame(xyz, np.array([]))
+        return np.array(self._icp.last_pose, dtype=np.float64)
+
+
+def odometry_poses(scans: Sequence[np.ndarray], max_range: float = 100.0,
+                   voxel_size: Optional[float] = None) -> np.ndarray:
+    """Poses [N, 4, 4] of scans in order from KISS-ICP LiDAR odometry (first scan = identity)."""
+    odo = Odometry(max_range=max_range, voxel_size=voxel_size)
+    return np.stack([odo(s) for s in scans]) if len(scans) else np.zeros((0, 4, 4))
+
+
+def _posed(path, times, pose_topic, max_gap):
+    pt, pp = read_pose_topic(path, pose_topic)
+    poses, ok = interpolate_poses(np.asarray(times), pt, pp, max_gap)
+    if not ok.any():
+        raise ValueError(f"{path}: no scan lies within the pose topic {pose_topic!r} "
+                         f"({pt[0]:.3f}-{pt[-1]:.3f} s)")
+    if not ok.all():
+        log.warning("%s: %d of %d scans lie outside the pose topic %r and are dropped",
+                    path, int((~ok).sum()), len(ok), pose_topic)
+    return poses, ok
+
+
+def read_recording(path: PathLike, topic: str, pose_topic: Optional[str] = None,
+                   max_scans: Optional[int] = None, max_gap: float = 0.5) -> Recording:
+    """Scans (in memory) and, with ``pose_topic``, their interpolated poses; scans outside the
+    pose topic's time range are dropped. For long recordings use :func:`recording_to_submaps`."""
+    times, scans = [], []
+    for t, pts in iter_scans(path, topic):
+        times.append(t)
+        scans.append(pts)
+        if max_scans is not None and len(scans) >= max_scans:
+            break
+    if not scans:
+        raise ValueError(f"{path}: topic {topic!r} has no messages")
+    times = np.asarray(times)
+    if pose_topic is None:
+        return Recording(times, scans, None)
+    poses, ok = _posed(path, times, pose_topic, max_gap)
+    return Recording(times[ok], [s for s, k in zip(scans, ok) if k], poses[ok])
+
+
+def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir: str,
+                         pose_topic: Optional[str] = None,
+                         options: SubmapOptions = SubmapOptions(),
+                         sensor_to_body: Optional[np.ndarray] = None,
+                         max_range: float = 100.0, max_gap: float = 0.5,
+                         spill_dir: Optional[PathLike] = None, progress: bool = True) -> Locations:
+    """Benchmark-style submaps of a recording (see :func:`build_submaps`). Poses come from
+    ``pose_topic`` (``sensor_to_body`` maps the LiDAR into the pose's frame) or, without one,
+    from KISS-ICP odometry. Scans are spilled to ``.npy`` files one at a time (a temporary folder
+    unless ``spill_dir``), so the recording never has to fit in memory."""
+    tmp = None
+    if spill_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="minkunext-bag-")
+        spill = Path(tmp.name)
+    else:
+        spill = Path(spill_dir)
+        spill.mkdir(parents=True, exist_ok=True)
+    try:
+        odo = Odometry(max_range=max_range) if pose_topic is None else None
+        times, files, poses = [], [], []
+        for i, (t, pts) in enumerate(iter_scans(path, topic)):
+            f = spill / f"{i:07d}.npy"
+            np.save(f, pts.astype(np.float32))
+            times.append(t)
+            files.append(f)
+            if odo is not None:
+                poses.append(odo(pts))
+        if not files:
+            raise ValueError(f"{path}: topic {topic!r} has no messages")
+        if odo is None:
+            poses, ok = _posed(path, times, pose_topic, max_gap)
+            files = [f for f, k in zip(files, ok) if k]
+            times = list(np.asarray(times)[ok])
+            poses = poses[ok]
+        stamps = [f"{int(round(t * 1e6)):d}" for t in times]  # microseconds, as the benchmark
+        return build_submaps(files, np.asarray(poses), out_root, run_dir, timestamps=stamps,
+                             options=options, progress=progress,
+                             sensor_to_world=sensor_to_body if odo is None else None)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
