@@ -33,10 +33,15 @@ def _cmd_embed_smoke(args: argparse.Namespace) -> int:
 
 def _load_model(args: argparse.Namespace):
     """The model of ``--checkpoint`` (``--model`` names its registry entry if given), else an
-    untrained ``--model`` (default minkunext), said plainly; returns (model, trained)."""
+    untrained ``--model`` (default minkunext), said plainly; returns (model, trained).
+    ``args.device`` becomes the device that runs (CUDA when available), said too."""
     import torch
 
+    from .embedding import default_device
     from .models import create_model, load_pretrained
+    if hasattr(args, "device"):
+        args.device = default_device(args.device)
+        print(f"device: {args.device}")
     if args.checkpoint:
         return load_pretrained(args.checkpoint, name=args.model), True
     args.model = args.model or "minkunext"
@@ -299,7 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model name (default minkunext)")
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps, list them")
     p.add_argument("--out", help="folder for results.md, results.json, recall.png")
     p.set_defaults(func=_cmd_evaluate)
@@ -362,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint")
     p.add_argument("--model", default=None)
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.set_defaults(func=_cmd_embed)
     p = sub.add_parser("demo", help="the main job: synthetic town -> train -> recall table")
     p.add_argument("--out", default="minkunext-demo")

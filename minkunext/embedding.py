@@ -10,7 +10,22 @@ from torch import nn
 from .sparse import collate
 
 
-def default_device() -> torch.device:
+def default_device(requested: Optional[Union[str, torch.device]] = None,
+                   model: Optional[nn.Module] = None) -> torch.device:
+    """The device to run on: ``requested`` if given (checked), else the accelerator ``model``'s
+    parameters are on, else CUDA when it is available, else the CPU."""
+    if requested is not None and str(requested) != "":
+        try:
+            device = torch.device(requested)
+        except (RuntimeError, ValueError) as e:
+            raise ValueError(f"device: {requested!r} is not a device ({e})") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device: {requested!r} asked for, but CUDA is not available here")
+        return device
+    if model is not None:
+        param = next(model.parameters(), None)
+        if param is not None and param.device.type != "cpu":
+            return param.device
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
@@ -18,8 +33,10 @@ def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_si
                  batch_size: int = 16, device: Optional[Union[str, torch.device]] = None,
                  progress: bool = False) -> np.ndarray:
     """Descriptors [len(clouds), D] of float clouds [N, 3] (benchmark's normalised frame); the
-    model in eval mode, no gradients, quantised as in training."""
-    device = torch.device(device) if device is not None else next(model.parameters()).device
+    model in eval mode, no gradients, quantised as in training. ``device``: see
+    :func:`default_device` (CUDA when available unless the model is on another accelerator);
+    the model is moved there."""
+    device = default_device(device, model)
     if batch_size < 1:
         raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
     for i, c in enumerate(clouds):

@@ -5,6 +5,8 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
+from .bootstrap import query_set_fingerprint
+
 from .checks import check_evaluation_inputs, checked_indices, positive_int
 
 
@@ -29,7 +31,9 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
                          search=_search) -> dict:
     """Recall@1..num_neighbours, AR@1 and AR@1% averaged with equal weight over every (database
     run i, query run j != i) pair that has at least one query with a true neighbour in i;
-    queries without a true neighbour are skipped."""
+    queries without a true neighbour are skipped. ``hits`` is the per-(query, pair) table the
+    bootstrap resamples: rank of the first true neighbour (-1: none in the top N) and whether one
+    is within the top 1 %."""
     n_runs = len(database_sets)
     if not (len(query_sets) == len(database_descriptors) == len(query_descriptors) == n_runs):
         raise ValueError("evaluate_descriptors: database_sets, query_sets and both descriptor "
@@ -40,6 +44,9 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
     recalls: List[np.ndarray] = []
     one_percent: List[float] = []
     num_queries = 0
+    table: Dict[str, list] = {"queries": [], "pairs": [], "query": [], "pair": [], "rank": [],
+                              "one_percent": []}
+    query_row: Dict[str, int] = {}
     for i in range(n_runs):
         db = np.asarray(database_descriptors[i])
         if len(db) == 0:
@@ -58,19 +65,27 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
             idx = checked_indices(search(db, qd, k), len(use), k, len(db), i, j)
             hits = np.zeros(num_neighbours)
             pct = 0
+            table["pairs"].append([i, j])
             for row, n in zip(idx, use):
                 true = set(truth[n])
                 found = [r for r, v in enumerate(row) if int(v) in true]
                 if found:
                     hits[found[0]] += 1
-                if any(int(v) in true for v in row[:threshold]):
-                    pct += 1
+                in_pct = any(int(v) in true for v in row[:threshold])
+                pct += in_pct
+                name = str(query_sets[j][keys[n]].get("query", f"{j}/{keys[n]}"))
+                table["query"].append(query_row.setdefault(name, len(query_row)))
+                table["pair"].append(len(table["pairs"]) - 1)
+                table["rank"].append(found[0] if found else -1)
+                table["one_percent"].append(int(in_pct))
             recalls.append(np.cumsum(hits) / len(use) * 100.0)
             one_percent.append(pct / len(use) * 100.0)
             num_queries += len(use)
     if not recalls:
         raise ValueError("evaluate_descriptors: no query has a true neighbour in another run")
     recall = np.mean(recalls, axis=0)
+    table["queries"] = list(query_row)
+    table["num_neighbours"] = int(num_neighbours)
     return {"recall_at_n": [float(v) for v in recall], "ar@1": float(recall[0]),
             "ar@1%": float(np.mean(one_percent)), "num_pairs": len(recalls),
-            "num_queries": int(num_queries)}
+            "num_queries": int(num_queries), "hits": table, "query_set": query_set_fingerprint(table)}

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict
+from typing import Dict, List, Optional
 
 from ..atomic import atomic_write_bytes
+from .bootstrap import DEFAULT_BOOTSTRAP, paired_difference, query_set_fingerprint, with_intervals
 
 COLUMNS = [("oxford", "Oxford"), ("university", "U.S."), ("residential", "R.A."),
            ("business", "B.D."), ("mean", "Mean")]
@@ -25,10 +26,33 @@ PUBLISHED = {  # AR@1 / AR@1% from the paper (REFERENCE.md)
 }
 
 
+def _cell(r: dict, key: str, n: Optional[int] = None) -> str:
+    """``70.2 [66.1, 74.0]``: a figure with its interval when the result carries one."""
+    if n is None:
+        v, ci = r[key], r.get(f"{key}_ci")
+    else:
+        v, ci = r[key][n], (r["recall_at_n_ci"][n] if "recall_at_n_ci" in r else None)
+    return f"{v:.1f}" + (f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci is not None else "")
+
+
+def _has_intervals(results: Dict[str, dict], bootstrap: int, seed: int) -> bool:
+    per = [results] if "hits" in results else [r for r in results.values() if isinstance(r, dict)]
+    return all(r.get("bootstrap", {}).get("resamples") == bootstrap
+               and r.get("bootstrap", {}).get("seed") == seed for r in per if "hits" in r)
+
+
+def _intervals(results: Dict[str, dict], bootstrap: Optional[int], seed: int) -> Dict[str, dict]:
+    """``results`` with bootstrap intervals (None: as they are); computed once per setting."""
+    if bootstrap is None or _has_intervals(results, bootstrap, seed):
+        return results
+    return with_intervals(results, bootstrap, seed)
+
+
 def results_markdown(results: Dict[str, dict], label: str = "ours",
                      published: bool = True) -> str:
-    """A Markdown table AR@1 / AR@1% per area and the mean, in the paper's column order; the
-    paper's rows below ours when a benchmark area is among the results."""
+    """A Markdown table AR@1 / AR@1% per area and the mean, in the paper's column order, with
+    95 % intervals where the results carry them; the paper's rows below ours when a benchmark
+    area is among the results."""
     names = dict(COLUMNS)
     known = [k for k, _ in COLUMNS if k in results]
     cols = [k for k in known if k != "mean"] + [k for k in results if k not in names]
@@ -37,7 +61,7 @@ def results_markdown(results: Dict[str, dict], label: str = "ours",
     lines = ["| | " + " | ".join(names.get(k, k) for k in cols) + " |",
              "| --- |" + " --- |" * len(cols)]
     lines.append(f"| {label} | " + " | ".join(
-        f"{results[k]['ar@1']:.1f} / {results[k]['ar@1%']:.1f}" for k in cols) + " |")
+        f"{_cell(results[k], 'ar@1')} / {_cell(results[k], 'ar@1%')}" for k in cols) + " |")
     if published and any(k in names and k != "mean" for k in results):
         for name, row in PUBLISHED.items():
             lines.append(f"| {name} (paper) | " + " | ".join(
@@ -46,10 +70,13 @@ def results_markdown(results: Dict[str, dict], label: str = "ours",
 
 
 def write_results(results: Dict[str, dict], out_dir, label: str = "ours",
-                  published: bool = True) -> Dict[str, Path]:
-    """results.md, results.json and recall.png in ``out_dir`` (each written atomically)."""
+                  published: bool = True, bootstrap: Optional[int] = DEFAULT_BOOTSTRAP,
+                  seed: int = 0) -> Dict[str, Path]:
+    """results.md, results.json and recall.png in ``out_dir`` (each written atomically), with
+    95 % bootstrap intervals over ``bootstrap`` resamples of the queries (None: none)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    results = _intervals(results, bootstrap, seed)
     md = results_markdown(results, label, published)
     atomic_write_bytes(out / "results.md", md.encode())
     atomic_write_bytes(out / "results.json", json.dumps(results, indent=1).encode())
@@ -58,7 +85,7 @@ def write_results(results: Dict[str, dict], out_dir, label: str = "ours",
 
 
 def plot_recall(results: Dict[str, dict], path) -> None:
-    """PNG of Recall@N (N = 1..25) per area."""
+    """PNG of Recall@N (N = 1..25) per area (or method), a band for each 95 % interval."""
     import io
 
     import matplotlib
@@ -67,8 +94,12 @@ def plot_recall(results: Dict[str, dict], path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     for key, r in results.items():
         rec = r["recall_at_n"]
-        ax.plot(range(1, len(rec) + 1), rec, marker="o", markersize=3,
-                linestyle="--" if key == "mean" else "-", label=key)
+        line, = ax.plot(range(1, len(rec) + 1), rec, marker="o", markersize=3,
+                        linestyle="--" if key == "mean" else "-", label=key)
+        if "recall_at_n_ci" in r:  # the 95 % interval as a band
+            lo, hi = zip(*r["recall_at_n_ci"])
+            ax.fill_between(range(1, len(rec) + 1), lo, hi, color=line.get_color(), alpha=0.15,
+                            linewidth=0)
     ax.set_xlabel("N (top-N candidates)")
     ax.set_ylabel("Recall@N (%)")
     ax.set_title("Recall@N")
@@ -81,22 +112,50 @@ def plot_recall(results: Dict[str, dict], path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def methods_markdown(methods: Dict[str, dict], area: str) -> str:
-    """A Markdown table of several methods on one area: AR@1, AR@1%, Recall@5, Recall@25."""
+def methods_markdown(methods: Dict[str, dict], area: str,
+                     paired: Optional[List[dict]] = None) -> str:
+    """A Markdown table of several methods on one area: AR@1, AR@1%, Recall@5, Recall@25 (with
+    95 % intervals where present), then the paired differences given."""
     lines = [f"| method ({area}) | AR@1 | AR@1% | R@5 | R@25 |", "| --- | --- | --- | --- | --- |"]
     for name, r in methods.items():
-        rec = r["recall_at_n"]
-        lines.append(f"| {name} | {r['ar@1']:.1f} | {r['ar@1%']:.1f} | {rec[min(4, len(rec) - 1)]:.1f}"
-                     f" | {rec[-1]:.1f} |")
+        n5 = min(4, len(r["recall_at_n"]) - 1)
+        lines.append(f"| {name} | {_cell(r, 'ar@1')} | {_cell(r, 'ar@1%')} | "
+                     f"{_cell(r, 'recall_at_n', n5)} | {_cell(r, 'recall_at_n', -1)} |")
+    if paired:
+        lines += ["", "| paired difference, same queries | AR@1 | AR@1% | R@5 | R@25 |",
+                  "| --- | --- | --- | --- | --- |"]
+        for d in paired:
+            n5 = min(4, len(d["recall_at_n"]) - 1)
+            lines.append(f"| {d['a']} - {d['b']} | {_cell(d, 'ar@1')} | {_cell(d, 'ar@1%')} | "
+                         f"{_cell(d, 'recall_at_n', n5)} | {_cell(d, 'recall_at_n', -1)} |")
     return "\n".join(lines) + "\n"
 
 
-def write_methods(methods: Dict[str, dict], out_dir, area: str, extra: Dict = None) -> Dict[str, Path]:
-    """results.md, results.json (``{"methods": {name: {...}}, ...extra}``) and recall.png."""
+def paired_table(methods: Dict[str, dict], bootstrap: int = DEFAULT_BOOTSTRAP,
+                 seed: int = 0) -> List[dict]:
+    """Paired differences (earlier minus later method) of every two methods evaluated on the
+    same query set."""
+    names = [n for n, r in methods.items() if "hits" in r]
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if query_set_fingerprint(methods[a]["hits"]) != query_set_fingerprint(methods[b]["hits"]):
+                continue
+            d = paired_difference(methods[a], methods[b], bootstrap, seed, names=(a, b))
+            out.append({"a": a, "b": b, **d})
+    return out
+
+
+def write_methods(methods: Dict[str, dict], out_dir, area: str, extra: Dict = None,
+                  bootstrap: Optional[int] = DEFAULT_BOOTSTRAP, seed: int = 0) -> Dict[str, Path]:
+    """results.md, results.json (``{"methods": {name: {...}}, "paired": [...], ...extra}``) and
+    recall.png; 95 % bootstrap intervals and paired differences unless ``bootstrap`` is None."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "results.md", methods_markdown(methods, area).encode())
-    payload = {"area": area, "methods": methods, **(extra or {})}
+    methods = {n: _intervals(r, bootstrap, seed) if "hits" in r else r for n, r in methods.items()}
+    paired = paired_table(methods, bootstrap, seed) if bootstrap is not None else []
+    atomic_write_bytes(out / "results.md", methods_markdown(methods, area, paired).encode())
+    payload = {"area": area, "methods": methods, "paired": paired, **(extra or {})}
     atomic_write_bytes(out / "results.json", json.dumps(payload, indent=1).encode())
     plot_recall(methods, out / "recall.png")
     return {"markdown": out / "results.md", "json": out / "results.json", "plot": out / "recall.png"}
