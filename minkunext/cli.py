@@ -52,10 +52,13 @@ def _load_model(args: argparse.Namespace):
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluation.benchmark import evaluate
+    from .evaluation.bootstrap import check_bootstrap, with_intervals
     from .evaluation.report import results_markdown, write_results
+    check_bootstrap(args.bootstrap)
     model, _ = _load_model(args)
     results = evaluate(model, args.root, areas=args.areas, batch_size=args.batch_size,
                        device=args.device, skip_bad=args.skip_bad)
+    results = with_intervals(results, args.bootstrap)
     label = args.checkpoint or f"{args.model} (untrained)"
     print(results_markdown(results, label=label))
     for area, r in results.items():
@@ -64,7 +67,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             for s in r["skipped"]:
                 print(f"  {s}")
     if args.out:
-        files = write_results(results, args.out, label=label)
+        files = write_results(results, args.out, label=label, bootstrap=args.bootstrap)
         print("wrote " + ", ".join(str(p) for p in files.values()))
     return 0
 
@@ -220,11 +223,15 @@ def _cmd_embed(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from .data.frame import SubmapFrame, read_frame
     from .data.pnv import read_submap
-    from .data.preprocess import make_submap
     from .data.readers import read_points
     from .atomic import atomic_write_bytes
     from .embedding import embed_clouds
+    frame = None
+    if args.raw:
+        frame = read_frame(args.frame) if args.frame else SubmapFrame(
+            crop=args.crop, scale=_scale_arg(args.scale))
     model, _ = _load_model(args)
     files = []
     for item in args.inputs:
@@ -232,14 +239,31 @@ def _cmd_embed(args: argparse.Namespace) -> int:
         files += sorted(q for q in p.iterdir() if q.is_file()) if p.is_dir() else [p]
     if not files:
         raise FileNotFoundError(f"{args.inputs}: no input files")
-    clouds = [make_submap(read_points(f)) if args.raw else read_submap(f) for f in files]
+    clouds = []
+    for f in files:
+        try:
+            clouds.append(frame.apply(read_points(f, fmt=args.format)) if frame else read_submap(f))
+        except ValueError as e:
+            msg = str(e)
+            raise ValueError(msg if msg.startswith(str(f)) else f"{f}: {msg}") from None
     desc = embed_clouds(model, clouds, batch_size=args.batch_size, device=args.device,
                         progress=True)
     buf = io.BytesIO()
-    np.savez(buf, paths=np.array([str(f) for f in files]), descriptors=desc)
+    extra = {"frame": np.array(frame.to_json())} if frame else {}
+    np.savez(buf, paths=np.array([str(f) for f in files]), descriptors=desc, **extra)
     atomic_write_bytes(args.out, buf.getvalue())
     print(f"{len(files)} clouds -> descriptors {desc.shape} in {args.out}")
     return 0
+
+
+def _scale_arg(text: str):
+    """--scale: 'crop', 'max' or a number of metres."""
+    if text in ("crop", "max"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"--scale: expected 'crop', 'max' or metres, got {text!r}") from None
 
 
 def _training_data(args: argparse.Namespace):
@@ -287,6 +311,142 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 130 if summary["status"] == "interrupted" else 0
 
 
+def _map_model(args: argparse.Namespace, meta: Optional[dict] = None):
+    """(model, checkpoint path or None) for a map: ``--checkpoint`` / ``--model``, else the
+    model recorded in the map ``meta`` (its checkpoint, or its registry entry and config)."""
+    from pathlib import Path
+
+    import torch
+
+    from .models import create_model, load_pretrained, model_entry
+    ckpt = args.checkpoint
+    recorded = (meta or {}).get("model") or {}
+    if ckpt is None and not args.model and recorded.get("checkpoint"):
+        ckpt = recorded["checkpoint"]
+        if not Path(ckpt).is_file():
+            raise FileNotFoundError(f"{ckpt}: the map's checkpoint is not there; give --checkpoint")
+    if ckpt:
+        return load_pretrained(ckpt, name=args.model), ckpt
+    name = args.model or recorded.get("name") or "minkunext"
+    cfg = (recorded.get("config") or {}) if name == recorded.get("name") else {}
+    torch.manual_seed(0)
+    if "baseline" not in model_entry(name).tags:
+        print(f"note: no --checkpoint given: {name} has untrained (random) weights")
+    return create_model(name, **cfg), None
+
+
+def _cmd_index(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .data.frame import SubmapFrame, read_frame
+    from .mapping import IndexOptions, PlaceMap, add_to_map, check_model, map_from_runs
+    from .mapping.build import describe, map_from_scans
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder (a map is a folder)")
+    existing = None
+    if (out / "map.json").is_file():
+        if not args.add:
+            raise ValueError(f"--out {out}: already holds a map; --add to add to it, or choose "
+                             "another folder")
+        existing = PlaceMap.load(out)
+    if bool(args.runs) == bool(args.scans):
+        raise ValueError("give run folders (benchmark layout) or --scans with --poses, not both")
+    opts = IndexOptions(kind=args.kind, nlist=args.nlist, nprobe=args.nprobe, rerank=args.rerank)
+    model, ckpt = _map_model(args, existing.meta if existing else None)
+    if existing is not None:
+        check_model(existing, model)  # before any work
+    frame = read_frame(args.frame) if args.frame else None
+    if args.scans:
+        from .data.submaps import SubmapOptions
+        poses, scans = _scans_and_poses(args)
+        fr = frame or SubmapFrame(crop=args.crop, scale=_scale_arg(args.scale))
+        new, skipped = map_from_scans(model, scans, poses, out, run=args.run, checkpoint=ckpt,
+                                      options=SubmapOptions(length=args.length,
+                                                            spacing=args.spacing, frame=fr),
+                                      index=opts, batch_size=args.batch_size,
+                                      device=args.device, skip_bad=args.skip_bad, progress=True)
+    else:
+        new, skipped = map_from_runs(model, args.runs, ckpt, args.subdir, args.csv, opts, frame,
+                                     batch_size=args.batch_size, device=args.device,
+                                     skip_bad=args.skip_bad, progress=True)
+    pm = add_to_map(existing, new)
+    pm.save(out)
+    for s in skipped:
+        print(f"skipped: {s}")
+    d = describe(pm)
+    print(f"map {out}: {d['entries']} entries ({len(new)} new), {d['model']} {d['descriptor_dim']}-d, "
+          f"{d['index']} index" + ("" if d["frame"] else "; no submap frame recorded (raw queries "
+                                   "will need --frame)"))
+    return 0
+
+
+def _scans_and_poses(args: argparse.Namespace):
+    """(poses [N, 4, 4], scan files) of ``--scans`` / ``--poses`` (KITTI file or pose CSV)."""
+    from pathlib import Path
+
+    from .data.readers import read_kitti_poses, read_pose_csv
+    d = Path(args.scans)
+    if not d.is_dir():
+        raise FileNotFoundError(f"--scans {d}: folder not found")
+    scans = sorted(p for p in d.iterdir() if p.is_file() and not p.name.startswith(".")
+                   and p.suffix.lower() in (".bin", ".pcd", ".ply", ".las", ".laz", ".npy"))
+    if not scans:
+        raise FileNotFoundError(f"--scans {d}: no scan files (.bin .pcd .ply .las .laz .npy)")
+    if not args.poses:
+        raise ValueError(f"--scans {d}: --poses is needed (a map needs where each scan was)")
+    poses = read_pose_csv(args.poses)[1] if args.poses.endswith(".csv") else read_kitti_poses(
+        args.poses)
+    if args.kitti:
+        from .data.submaps import KITTI_CAM_TO_ZUP, KITTI_VELO_TO_CAM
+        poses = KITTI_CAM_TO_ZUP[None] @ poses @ KITTI_VELO_TO_CAM[None]
+    if len(poses) != len(scans):
+        raise ValueError(f"--poses {args.poses}: {len(poses)} poses for {len(scans)} scans in {d}")
+    return poses, scans
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from .atomic import atomic_write_bytes
+    from .data.frame import read_frame
+    from .mapping import PlaceMap, localize_files, results_table
+    if args.json and Path(args.json).is_dir():
+        raise ValueError(f"--json {args.json}: is a folder, expected a file path")
+    if args.k < 1:
+        raise ValueError(f"-k: expected >= 1, got {args.k}")
+    pm = PlaceMap.load(args.map)
+    model, _ = _map_model(args, pm.meta)
+    files = []
+    for item in args.queries:
+        p = Path(item)
+        if p.is_dir():
+            files += sorted(q for q in p.iterdir() if q.is_file() and not q.name.startswith("."))
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise FileNotFoundError(f"{p}: query scan not found")
+    if not files:
+        raise FileNotFoundError(f"{args.queries}: no query files")
+    frame = read_frame(args.frame) if args.frame else None
+    results, skipped = localize_files(pm, model, files, args.raw, args.k, args.rerank, frame,
+                                      args.skip_bad, args.device, args.format)
+    print(results_table(results))
+    for s in skipped:
+        print(f"skipped: {s}")
+    if results:
+        t = {k: sum(r.timings.get(k, 0.0) for r in results) / len(results)
+             for k in ("preprocess", "embed", "search")}
+        print("mean per query: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in t.items()))
+    if args.json:
+        doc = {"map": str(args.map), "model": pm.meta["model"]["name"], "k": args.k,
+               "queries": [r.to_dict() for r in results], "skipped": skipped}
+        atomic_write_bytes(args.json, (json.dumps(doc, indent=1) + "\n").encode())
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -308,6 +468,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps, list them")
     p.add_argument("--out", help="folder for results.md, results.json, recall.png")
+    p.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                   help="resamples of the queries for the 95 %% intervals (default 1000)")
     p.set_defaults(func=_cmd_evaluate)
     p = sub.add_parser("eval-sets", help="write the evaluation pickles of areas")
     p.add_argument("--root", required=True)
@@ -364,7 +526,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", help="files or folders of benchmark .bin submaps / scans")
     p.add_argument("--out", required=True, help="output .npz (paths, descriptors)")
     p.add_argument("--raw", action="store_true",
-                   help="inputs are raw metric scans: ground removal + 4096 points first")
+                   help="inputs are raw metric scans, made into submaps by the submap frame "
+                   "(--frame, or --crop / --scale; recorded in the .npz)")
+    p.add_argument("--frame", help="with --raw: the frame of a prepared run (its "
+                   "<subdir>.build.json), a frame JSON or an embed .npz")
+    p.add_argument("--crop", type=float, default=25.0, help="with --raw: crop half-size, metres")
+    p.add_argument("--scale", default="crop", help="with --raw: metres mapped to 1: 'crop' "
+                   "(the crop; fixed cell size), 'max' (per scan, as the benchmark) or a number")
+    p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
+                   help=".bin layout of the scans where it cannot be told from the file")
     p.add_argument("--checkpoint")
     p.add_argument("--model", default=None)
     p.add_argument("--batch-size", type=int, default=16)
@@ -379,6 +549,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="demo", help="training preset or YAML file")
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="override training config keys")
     p.set_defaults(func=_cmd_demo)
+    p = sub.add_parser("index", help="build (or --add to) a map: descriptors of submaps + positions")
+    p.add_argument("runs", nargs="*", help="benchmark-layout run folders (submaps + location CSV)")
+    p.add_argument("--out", required=True, help="map folder")
+    p.add_argument("--add", action="store_true", help="add to the map already in --out")
+    p.add_argument("--scans", help="instead of run folders: a folder of raw metric scans")
+    p.add_argument("--poses", help="with --scans: KITTI pose file or pose CSV, one per scan")
+    p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")
+    p.add_argument("--run", default="run", help="with --scans: name of the run in the map")
+    p.add_argument("--length", type=float, default=20.0)
+    p.add_argument("--spacing", type=float, default=10.0)
+    p.add_argument("--crop", type=float, default=25.0)
+    p.add_argument("--scale", default="crop", help="metres mapped to 1: 'crop', 'max' or metres")
+    p.add_argument("--subdir", default="pointcloud_20m", help="submap folder of each run")
+    p.add_argument("--csv", default="pointcloud_locations_20m.csv", help="location CSV of each run")
+    p.add_argument("--frame", help="submap frame JSON / build record, for runs without a record")
+    p.add_argument("--kind", default="flat", choices=["flat", "ivfpq"])
+    p.add_argument("--nlist", type=int, default=0, help="IVF-PQ lists (0: about 4 sqrt(N))")
+    p.add_argument("--nprobe", type=int, default=16)
+    p.add_argument("--rerank", type=int, default=100,
+                   help="IVF-PQ: candidates re-ranked exactly on the stored descriptors")
+    p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
+    p.add_argument("--model", default=None, help="registered model (e.g. scan_context)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--device", default=None)
+    p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps / scans")
+    p.set_defaults(func=_cmd_index)
+    p = sub.add_parser("localize", help="top-k map matches of query scans (table, --json)")
+    p.add_argument("queries", nargs="+", help="query files or folders")
+    p.add_argument("--map", required=True, help="map folder built by 'minkunext index'")
+    p.add_argument("--raw", action="store_true",
+                   help="queries are raw metric scans (put through the map's submap frame)")
+    p.add_argument("-k", type=int, default=5, help="matches per query")
+    p.add_argument("--rerank", type=int, default=None, help="override the map's re-rank depth")
+    p.add_argument("--json", help="also write the matches here")
+    p.add_argument("--frame", help="submap frame, only for maps that record none")
+    p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
+                   help=".bin layout of raw scans where it cannot be told from the file")
+    p.add_argument("--checkpoint", help="default: the map's checkpoint")
+    p.add_argument("--model", default=None, help="default: the map's model")
+    p.add_argument("--device", default=None)
+    p.add_argument("--skip-bad", action="store_true", help="skip unreadable query files")
+    p.set_defaults(func=_cmd_localize)
     return ap
 
 

@@ -4,7 +4,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from minkunext.data.preprocess import fit_ground_plane, ground_fraction, ground_mask, make_submap
+from minkunext.data.frame import SubmapFrame
+from minkunext.data.preprocess import (fit_ground_plane, ground_fraction, ground_mask,
+                                       voxel_downsample_exact)
 from minkunext.data.readers import read_kitti_poses, read_points, read_pose_csv
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -41,23 +43,29 @@ def test_ground_plane_and_removal(rng):
     assert ground_fraction(pts, pts[~g]) < 0.02
 
 
-def test_make_submap_valid_and_deterministic(rng):
+def test_frame_submap_valid_and_deterministic(rng):
     pts = street_scan(rng)
-    a, b = make_submap(pts), make_submap(pts.copy())
+    a, b = SubmapFrame().apply(pts), SubmapFrame().apply(pts.copy())
     assert_valid_submap(a)
     assert np.array_equal(a, b)
-    assert_valid_submap(make_submap(pts, num_points=1000, remove_ground=False), 1000)
+    assert not np.array_equal(a, SubmapFrame(seed=1).apply(pts))  # the seed is used
+    kept = SubmapFrame(num_points=1000, remove_ground=False, crop=None, scale="max").apply(pts)
+    assert_valid_submap(kept, 1000)
+    # ground removal on: (almost) no ground left in the submap; off: the ground stays
+    ground = SubmapFrame(crop=None, scale="max", num_points=1000).apply(pts)
+    def low(s):  # fraction of points on the lowest plane of the scene's tilt (about 0.15 m)
+        r = s[:, 2] - 0.02 * s[:, 0]
+        return float((r < r.min() + 0.005).mean())
+    assert low(kept) > 0.5 and low(ground) < 0.1  # measured 0.63 and 0.02
 
 
-def test_make_submap_bad_input(rng):
-    with pytest.raises(ValueError, match="empty"):
-        make_submap(np.zeros((0, 3)))
-    pts = street_scan(rng, 5000)
-    pts[3, 1] = np.nan
-    with pytest.raises(ValueError, match="1 points with NaN"):
-        make_submap(pts)
-    with pytest.raises(ValueError, match="fewer than num_points"):
-        make_submap(street_scan(rng, 3000))
+def test_voxel_downsample_exact_count_and_centroids(rng):
+    pts = rng.uniform(0, 10, (5000, 3))
+    sub = voxel_downsample_exact(pts, 700)
+    assert sub.shape == (700, 3) and len(np.unique(sub, axis=0)) == 700
+    assert sub.min() >= 0 and sub.max() <= 10  # centroids of points inside the box
+    with pytest.raises(ValueError, match="only 1 distinct|fewer than 10 distinct"):
+        voxel_downsample_exact(np.ones((50, 3)), 10)
 
 
 def test_readers_roundtrip(tmp_path, rng):
@@ -121,13 +129,16 @@ def test_real_scans_to_valid_submaps():
     files = [REAL / "kitti00" / "000000.bin", REAL / "kitti_revisit" / "000720.bin",
              REAL / "single_scans" / "nuscenes_lidar_top.pcd.bin",
              REAL / "single_scans" / "kitti_000008_fov.bin"]
-    if pytest.importorskip("pypcd4"):
+    try:
+        import pypcd4  # noqa: F401
         files.append(REAL / "velodyne_pair" / "fastgicp_251370668.pcd")
+    except ImportError:  # the other formats are still checked
+        pass
     for f in files:
         pts = read_points(f)[:, :3]
         g = ground_mask(pts)
         assert 0.1 < g.mean() < 0.8, f
         assert ground_fraction(pts, pts[~g]) < 0.06, f  # measured 0.1-4.9 % on these scans
-        assert_valid_submap(make_submap(pts))
+        assert_valid_submap(SubmapFrame().apply(pts))
     t, poses = read_pose_csv(REAL / "kitti00" / "poses_subset.csv")
     assert poses.shape == (2239, 4, 4) and np.allclose(poses[0, :3, :3], np.eye(3), atol=1e-6)

@@ -1,5 +1,6 @@
-"""Raw clouds to benchmark-style submaps: ground removal, adaptive voxel downsampling to exactly
-``num_points``, centring and scaling to [-1, 1].
+"""The steps that turn metric clouds into benchmark-style submaps: ground removal, adaptive voxel
+downsampling to exactly ``num_points``, centring and scaling to [-1, 1]. They are composed in one
+place, :class:`minkunext.data.frame.SubmapFrame`.
 
 Ground removal: a RANSAC plane fitted to the lowest point of every 2 m x 2 m column (normal
 within ~25 degrees of vertical), refined by least squares, then a local ground height per column
@@ -131,26 +132,6 @@ def normalise(points: np.ndarray, scale: Optional[float] = None) -> np.ndarray:
     if np.abs(pts).max() > 1.0:
         raise ValueError(f"scale: {scale} m leaves points outside [-1, 1]")
     return pts
-
-
-def make_submap(points: np.ndarray, num_points: int = 4096, remove_ground: bool = True,
-                ground_band: float = 0.25, scale: Optional[float] = None,
-                seed: int = 0) -> np.ndarray:
-    """One cloud (float [N, 3+], metric, z up) -> float64 [num_points, 3] submap in the
-    benchmark's normalised frame (ground removed, zero mean, within [-1, 1])."""
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise ValueError(f"points: expected shape [N, 3+], got {pts.shape}")
-    xyz = pts[:, :3]
-    if len(xyz) == 0:
-        raise ValueError("points: empty cloud")
-    if not np.isfinite(xyz).all():
-        raise ValueError(f"points: {int((~np.isfinite(xyz).all(1)).sum())} points with NaN or Inf "
-                         "(drop them first)")
-    if remove_ground:
-        xyz = xyz[~ground_mask(xyz, ground_band, seed)]
-    sub = voxel_downsample_exact(xyz, num_points, seed)
-    return normalise(sub, scale)
 
 
 def ground_fraction(original_xyz: np.ndarray, kept_xyz: np.ndarray, band: float = 0.25,

@@ -34,14 +34,14 @@ def _bin_layout(path: Path, layout: Optional[str]) -> str:
     return "kitti"
 
 
-def read_points(path: PathLike, bin_layout: Optional[str] = None) -> np.ndarray:
+def read_points(path: PathLike, fmt: Optional[str] = None) -> np.ndarray:
     """Points of a scan file as float64 [N, 3] or [N, 4] (x, y, z[, intensity])."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: scan file not found")
     suffix = path.suffix.lower()
     if suffix == ".bin":
-        layout = _bin_layout(path, bin_layout)
+        layout = _bin_layout(path, fmt)
         dtype, cols = BIN_LAYOUTS[layout]
         size = path.stat().st_size
         rec = np.dtype(dtype).itemsize * cols

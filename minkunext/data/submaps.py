@@ -4,14 +4,18 @@ of travel, turn each into a benchmark-style submap and write the benchmark layou
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import hashlib
+import json
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence, Union
 
 import numpy as np
 
-from .pnv.layout import Locations, PathLike, read_locations, write_locations, write_submap
-from .preprocess import make_submap, pack_cells
+from ..atomic import atomic_write_bytes
+from .frame import SubmapFrame
+from .pnv.layout import Locations, PathLike, read_submap, write_locations, write_submap
+from .preprocess import pack_cells
 from .readers import read_points
 
 log = logging.getLogger(__name__)
@@ -24,14 +28,27 @@ KITTI_CAM_TO_ZUP = np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0
 ScanSource = Union[PathLike, Callable[[], np.ndarray]]
 
 
-@dataclass
+@dataclass(frozen=True)
 class SubmapOptions:
+    """How scans along a trajectory are grouped into submaps; ``frame`` turns each group into
+    a submap."""
+
     length: float = 20.0  # metres of trajectory accumulated into one submap
     spacing: float = 10.0  # metres of travel between submap centres
-    crop: float = 25.0  # keep points within this XY half-size of the submap centre
-    num_points: int = 4096
-    remove_ground: bool = True
+    frame: SubmapFrame = field(default_factory=SubmapFrame)
     min_scan_points: int = 100
+
+    def __post_init__(self) -> None:
+        for name in ("length", "spacing"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a positive number of metres, got {v!r}")
+        if not isinstance(self.frame, SubmapFrame):
+            raise ValueError(f"frame: expected a SubmapFrame, got {type(self.frame).__name__}")
+
+    def to_dict(self) -> dict:
+        return {"length": float(self.length), "spacing": float(self.spacing),
+                "min_scan_points": int(self.min_scan_points), "frame": self.frame.to_dict()}
 
 
 def trajectory_distance(positions: np.ndarray) -> np.ndarray:
@@ -60,18 +77,26 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
                   world_fix: Optional[np.ndarray] = None, csv_name: str = "pointcloud_locations.csv",
                   subdir: str = "pointcloud_submaps", skip_bad: bool = False,
                   progress: bool = True, reported_positions: Optional[np.ndarray] = None,
-                  prevoxel: Optional[float] = 0.05, memo: Optional[dict] = None) -> Locations:
+                  prevoxel: Optional[float] = 0.05, memo: Optional[dict] = None,
+                  rebuild: bool = False) -> Locations:
     """Write submaps of one run to ``out_root/run_dir/subdir`` and its CSV; returns the locations.
 
     ``poses`` [N, 4, 4] map scan i to the world; ``sensor_to_world`` (pose-frame calibration,
     e.g. :data:`KITTI_VELO_TO_CAM`) is applied first and ``world_fix`` (e.g.
-    :data:`KITTI_CAM_TO_ZUP`) after, so that the world is z-up. Existing submaps are kept.
+    :data:`KITTI_CAM_TO_ZUP`) after, so that the world is z-up.
+
+    Resumable: the build options are recorded in ``subdir.build.json`` before the first submap;
+    a later call with the same options keeps every submap file that verifies (size, finite, in
+    [-1, 1]) and builds the rest. With other options it refuses, unless ``rebuild``.
     """
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
         raise ValueError(f"poses: expected [N, 4, 4], got {poses.shape}")
     if len(poses) != len(scans):
         raise ValueError(f"poses: {len(poses)} poses for {len(scans)} scans")
+    if not np.isfinite(poses).all():
+        bad = np.nonzero(~np.isfinite(poses).reshape(len(poses), -1).all(1))[0]
+        raise ValueError(f"poses: non-finite values in pose(s) {bad[:5].tolist()}")
     if timestamps is not None and len(timestamps) != len(scans):
         raise ValueError(f"timestamps: {len(timestamps)} for {len(scans)} scans")
     calib = np.eye(4) if sensor_to_world is None else np.asarray(sensor_to_world, float)
@@ -84,12 +109,14 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
     dist = trajectory_distance(pos)
     centres = submap_centres(dist, options.length, options.spacing)
     stamps = [str(t) for t in (timestamps if timestamps is not None else range(len(scans)))]
+    dup = _first_duplicate(stamps)
+    if dup is not None:
+        raise ValueError(f"timestamps: {dup!r} appears more than once (submap names must be unique)")
     out_dir = Path(out_root) / run_dir
     csv_path = out_dir / csv_name
-    done = {}
-    if csv_path.is_file():
-        old = read_locations(csv_path)
-        done = {t: (n, e) for t, n, e in zip(old.timestamps, old.northing, old.easting)}
+    record = build_record(options, world, stamps, prevoxel)
+    reuse = _check_record(out_dir, subdir, record, rebuild)
+    frame = options.frame
     cache: dict = {}
     rows: List[tuple] = []
     emitted: set = set()
@@ -108,18 +135,17 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
             continue
         emitted.add(stamp)
         target = out_dir / subdir / f"{stamp}.bin"
-        centre = pos[mid]
-        if target.is_file() and stamp in done:
-            rows.append((stamp, done[stamp][0], done[stamp][1]))
+        row = (stamp, float(report[mid, 1]), float(report[mid, 0]))  # northing y, easting x
+        if reuse and _verified(target, frame.num_points):
+            rows.append(row)
             continue
         key = (mid, round(float(c), 6))
         if memo is not None and key in memo:  # built by an earlier call over the same scans
             sub = memo[key]
         else:
             try:
-                sub = make_submap(_accumulate(scans, members, cache, world, centre, options,
-                                              skip_bad, prevoxel),
-                                  options.num_points, options.remove_ground)
+                sub = frame.apply(_accumulate(scans, members, cache, world, pos[mid], options,
+                                              skip_bad, prevoxel))
             except ValueError as e:
                 if not skip_bad:
                     raise ValueError(f"submap at {c:.1f} m (scan {stamp}): {e}") from None
@@ -128,11 +154,88 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
             if memo is not None:
                 memo[key] = sub
         write_submap(target, sub)
-        rows.append((stamp, float(report[mid, 1]), float(report[mid, 0])))  # northing y, easting x
+        rows.append(row)
     loc = Locations([r[0] for r in rows], np.array([r[1] for r in rows]),
                     np.array([r[2] for r in rows]))
     write_locations(csv_path, loc)
     return loc
+
+
+def _first_duplicate(items: Sequence[str]) -> Optional[str]:
+    seen: set = set()
+    for x in items:
+        if x in seen:
+            return x
+        seen.add(x)
+    return None
+
+
+def build_record(options: SubmapOptions, world: np.ndarray, stamps: Sequence[str],
+                 prevoxel: Optional[float]) -> dict:
+    """What determines a run's submaps: options, frame, prevoxel and a digest of the world
+    poses and timestamps."""
+    h = hashlib.sha256(np.ascontiguousarray(np.round(world, 9)).tobytes())
+    h.update("\n".join(stamps).encode())
+    return {"version": 1, "options": options.to_dict(),
+            "prevoxel": None if prevoxel is None else float(prevoxel),
+            "trajectory_sha256": h.hexdigest()}
+
+
+def record_path(out_dir: Path, subdir: str) -> Path:
+    return out_dir / f"{subdir}.build.json"
+
+
+def _check_record(out_dir: Path, subdir: str, record: dict, rebuild: bool) -> bool:
+    """Write this build's record; True when existing submaps were built with it (reusable)."""
+    path = record_path(out_dir, subdir)
+    folder = out_dir / subdir
+    existing = folder.is_dir() and any(folder.glob("*.bin"))
+    old = None
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            old = {"unreadable": True}
+    if old == record:
+        return True
+    if existing and not rebuild:
+        if old is None:
+            why = "no build record (made by another tool or an older version)"
+        else:
+            diff = _record_diff(old, record)
+            why = f"other options ({diff})"
+        raise ValueError(f"{folder}: holds submaps built with {why}; rebuild them (rebuild=True, "
+                         "prepare --rebuild) or write elsewhere")
+    atomic_write_bytes(path, (json.dumps(record, indent=1, sort_keys=True) + "\n").encode())
+    return False
+
+
+def _record_diff(old: dict, new: dict, prefix: str = "") -> str:
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            sub = _record_diff(a, b, f"{prefix}{k}.")
+            if sub:
+                out.append(sub)
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} -> {b!r}" if "sha" not in k else f"{prefix}{k} differs")
+    return ", ".join(out)
+
+
+def _verified(path: Path, num_points: int) -> bool:
+    """A submap file that is complete and valid (size, finite, within [-1, 1])."""
+    if not path.is_file():
+        return False
+    try:
+        pts = read_submap(path, num_points)
+    except ValueError:
+        log.warning("%s: damaged, rebuilding it", path)
+        return False
+    if np.abs(pts).max() > 1.0 + 1e-9:
+        log.warning("%s: points outside [-1, 1], rebuilding it", path)
+        return False
+    return True
 
 
 def _accumulate(scans, members, cache: dict, world: np.ndarray, centre: np.ndarray,
@@ -145,9 +248,10 @@ def _accumulate(scans, members, cache: dict, world: np.ndarray, centre: np.ndarr
         pts = cache[i]
         if pts is None:
             continue
-        xyz = pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3]
-        keep = np.all(np.abs(xyz[:, :2] - centre[:2]) <= options.crop, axis=1)
-        clouds.append(xyz[keep] - centre)
+        xyz = pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3] - centre
+        if options.frame.crop is not None:  # the frame crops again; this keeps the cloud small
+            xyz = xyz[np.all(np.abs(xyz[:, :2]) <= options.frame.crop, axis=1)]
+        clouds.append(xyz)
     for i in [k for k in cache if k < members[0]]:
         del cache[i]  # scans behind the window are not needed again
     cloud = np.concatenate(clouds) if clouds else np.zeros((0, 3))

@@ -14,6 +14,7 @@ import numpy as np
 from ..pnv.areas import Area
 from ..pnv.layout import PathLike
 from ...atomic import atomic_write_bytes
+from ..frame import SubmapFrame
 from ..submaps import SubmapOptions, build_submaps
 from .lidar import PushBroomLidar, RayCaster, SpinningLidar, objects_to_triangles, scan, sensor_offset
 from .routes import drive, gps_noise, serpentine_loop
@@ -137,8 +138,8 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         memo: dict = {}
         for subdir, csv_name, spacing, key in ((TEST_DIR, TEST_CSV, cfg.test_spacing, "test"),
                                                (TRAIN_DIR, TRAIN_CSV, cfg.train_spacing, "train")):
-            opts = SubmapOptions(length=cfg.length, spacing=spacing, crop=cfg.crop,
-                                 min_scan_points=10)
+            opts = SubmapOptions(length=cfg.length, spacing=spacing, min_scan_points=10,
+                                 frame=SubmapFrame(crop=cfg.crop, scale="max"))
             loc = build_submaps([_const(s) for s in scans], poses, root / area.folder, run,
                                 timestamps=stamps, options=opts, sensor_to_world=calib,
                                 csv_name=csv_name, subdir=subdir, skip_bad=True,
