@@ -10,6 +10,7 @@ from typing import Any, Dict, Tuple, Union
 import numpy as np
 
 from ..atomic import atomic_write_bytes
+from .pickle_guard import AllocationBudget, guarded_constructors, plain_arrays
 
 _NUMPY = {
     ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
@@ -39,13 +40,14 @@ class TrainingTuple:
 
 
 class _Restricted(pickle.Unpickler):
-    def __init__(self, f, allow_numpy: bool, allow_tuples: bool):
+    def __init__(self, f, allow_numpy: bool, allow_tuples: bool, budget: AllocationBudget):
         super().__init__(f)
         self.allow_numpy, self.allow_tuples = allow_numpy, allow_tuples
+        self.guarded = guarded_constructors(budget)
 
     def find_class(self, module: str, name: str):
         if self.allow_numpy and (module, name) in _NUMPY:
-            return super().find_class(module, name)
+            return self.guarded.get(name) or super().find_class(module, name)
         if self.allow_tuples and name == "TrainingTuple":
             return TrainingTuple
         raise pickle.UnpicklingError(f"refusing to load global {module}.{name}")
@@ -54,15 +56,20 @@ class _Restricted(pickle.Unpickler):
 def safe_load(path: Union[str, os.PathLike], allow_numpy: bool = False,
               allow_training_tuples: bool = False) -> Any:
     """Load a pickle that may hold only plain containers, strings and numbers (optionally numpy
-    arrays and TrainingTuple records); anything else raises ValueError naming the file."""
+    arrays and TrainingTuple records); anything else raises ValueError naming the file, as does
+    a pickle whose arrays would allocate more than a bound proportional to its size."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: pickle not found")
     try:
         with open(path, "rb") as f:
-            return _Restricted(f, allow_numpy, allow_training_tuples).load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, TypeError, ValueError) as e:
-        raise ValueError(f"{path}: not a safe pickle of plain data ({e})") from None
+            budget = AllocationBudget(os.fstat(f.fileno()).st_size)
+            return plain_arrays(_Restricted(f, allow_numpy, allow_training_tuples, budget).load(),
+                                budget)
+    except (pickle.UnpicklingError, EOFError, AttributeError, TypeError, ValueError,
+            MemoryError, RecursionError, OverflowError, IndexError, KeyError) as e:
+        raise ValueError(f"{path}: not a safe pickle of plain data "
+                         f"({type(e).__name__}: {e})") from None
 
 
 def dump(obj: Any, path: Union[str, os.PathLike]) -> None:

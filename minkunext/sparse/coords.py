@@ -16,6 +16,7 @@ import torch
 # (a stride-s output cell lies at most s - 1 below its children; kernel offsets reach r * d * ts).
 _PAD = 1 << 14
 _MAX_KEY = (1 << 62)
+_MAX_COORD = (1 << 62) - _PAD  # |coordinate| bound: padded box and keys stay inside int64
 
 
 class CoordinateSet:
@@ -58,15 +59,18 @@ class CoordinateManager:
 
     def __init__(self, coords: torch.Tensor, batch_size: int):
         self.batch_size = int(batch_size)
-        if coords.shape[0]:
-            lo = coords[:, 1:].min(0).values - _PAD
-            hi = coords[:, 1:].max(0).values + _PAD
-        else:
-            lo = torch.full((3,), -_PAD, dtype=torch.long, device=coords.device)
-            hi = torch.full((3,), _PAD, dtype=torch.long, device=coords.device)
-        self.lo = lo.to(torch.long)
-        self.span = (hi - lo + 1).to(torch.long)
-        sx, sy, sz = (int(v) for v in self.span.tolist())
+        # bounds in Python ints: int64 arithmetic would wrap for coordinates near +-2^63
+        mn, mx = (torch.stack([coords[:, 1:].min(0).values, coords[:, 1:].max(0).values]).tolist()
+                  if coords.shape[0] else ([0, 0, 0], [0, 0, 0]))
+        if min(mn) < -_MAX_COORD or max(mx) > _MAX_COORD:
+            raise ValueError(f"coords: spatial coordinates from {min(mn)} to {max(mx)} outside "
+                             f"+-{_MAX_COORD} (2^62 - 2^14) cells; use a larger cell size")
+        lo = [v - _PAD for v in mn]
+        span = [h + _PAD - l + 1 for h, l in zip(mx, lo)]
+        self.lo = torch.tensor(lo, dtype=torch.long, device=coords.device)
+        self.span = torch.tensor([min(s, _MAX_KEY) for s in span], dtype=torch.long,
+                                 device=coords.device)
+        sx, sy, sz = span
         if max(self.batch_size, 1) * sx * sy * sz >= _MAX_KEY:
             raise ValueError(
                 "coords: spatial range too large to index (span "

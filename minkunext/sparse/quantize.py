@@ -25,7 +25,11 @@ def quantize(points: ArrayLike, cell_size: float) -> Tuple[torch.Tensor, torch.T
     p = p[:, :3].to(torch.float32)
     if p.shape[0] and not bool(torch.isfinite(p).all()):
         raise ValueError("points: contain NaN or Inf")
-    cells = torch.floor(p / torch.tensor(float(cell_size), dtype=torch.float32)).to(torch.long)
+    cells = torch.floor(p / torch.tensor(float(cell_size), dtype=torch.float32))
+    if cells.shape[0] and float(cells.abs().max()) >= 2.0 ** 62:
+        raise ValueError(f"points: coordinates up to {float(p.abs().max()):.3g} are beyond 2^62 "
+                         f"cells of size {cell_size} (int64 cells would wrap)")
+    cells = cells.to(torch.long)
     if cells.shape[0] == 0:
         return cells, torch.zeros(0, dtype=torch.long)
     rel = cells - cells.min(0).values
