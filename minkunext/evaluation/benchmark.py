@@ -8,7 +8,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 from torch import nn
 
-from ..data.pnv import build_evaluation_sets, get_area, read_submap
+from ..data.pnv import Area, build_evaluation_sets, get_area, list_runs, read_submap
 from ..embedding import embed_clouds
 from .recall import evaluate_descriptors
 
@@ -71,7 +71,22 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
     result["area"] = area.name
     result["skipped"] = skipped
     result["num_submaps"] = len(good)
+    result.update(run_coverage(root, area))
+    if result["missing_runs"]:
+        log.warning("%s: only %d of the protocol's %d test runs are under %s (missing: %s); its "
+                    "figures are not comparable with published ones", area.name,
+                    result["runs_evaluated"], result["runs_in_protocol"], root,
+                    ", ".join(result["missing_runs"]))
     return result
+
+
+def run_coverage(benchmark_root, area: Area) -> dict:
+    """How many of the area's test runs are present: ``runs_evaluated``, ``runs_in_protocol``
+    (the area's named runs; every run found when it names none) and the ``missing_runs``."""
+    found = list_runs(Path(benchmark_root), area, area.test_runs)
+    protocol = list(area.test_runs) if area.test_runs is not None else found
+    return {"runs_evaluated": len(found), "runs_in_protocol": len(protocol),
+            "missing_runs": [r for r in protocol if r not in found]}
 
 
 def evaluate(model: nn.Module, benchmark_root, areas: Sequence[str] = ("oxford", "university",
@@ -87,10 +102,15 @@ def evaluate(model: nn.Module, benchmark_root, areas: Sequence[str] = ("oxford",
 
 
 def mean_of(results: Dict[str, dict]) -> dict:
+    """Equal-weight mean over the areas; run counts summed where the areas carry them."""
     per = [r for k, r in results.items() if k != "mean"]
-    return {"ar@1": float(np.mean([r["ar@1"] for r in per])),
+    mean = {"ar@1": float(np.mean([r["ar@1"] for r in per])),
             "ar@1%": float(np.mean([r["ar@1%"] for r in per])),
             "recall_at_n": [float(v) for v in np.mean([r["recall_at_n"] for r in per], axis=0)]}
+    if per and all("runs_in_protocol" in r for r in per):
+        for key in ("runs_evaluated", "runs_in_protocol"):
+            mean[key] = int(sum(r[key] for r in per))
+    return mean
 
 
-__all__: List[str] = ["evaluate", "evaluate_area", "mean_of"]
+__all__: List[str] = ["evaluate", "evaluate_area", "mean_of", "run_coverage"]

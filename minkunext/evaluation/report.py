@@ -61,12 +61,23 @@ def results_markdown(results: Dict[str, dict], label: str = "ours",
     lines = ["| | " + " | ".join(names.get(k, k) for k in cols) + " |",
              "| --- |" + " --- |" * len(cols)]
     lines.append(f"| {label} | " + " | ".join(
-        f"{_cell(results[k], 'ar@1')} / {_cell(results[k], 'ar@1%')}" for k in cols) + " |")
+        f"{_cell(results[k], 'ar@1')} / {_cell(results[k], 'ar@1%')}{_runs_cell(results[k])}"
+        for k in cols) + " |")
     if published and any(k in names and k != "mean" for k in results):
         for name, row in PUBLISHED.items():
             lines.append(f"| {name} (paper) | " + " | ".join(
                 f"{row[k][0]:.1f} / {row[k][1]:.1f}" if k in row else "-" for k in cols) + " |")
+    lines += [f"\n**{k}: {r['runs_evaluated']} of the protocol's {r['runs_in_protocol']} test runs "
+              f"evaluated** (missing: {', '.join(r['missing_runs'])}); not comparable with the "
+              "paper's figures." for k, r in results.items() if r.get("missing_runs")]
     return "\n".join(lines) + "\n"
+
+
+def _runs_cell(r: dict) -> str:
+    """`` (20 of 23 runs)`` where a result covers fewer test runs than its protocol has."""
+    if r.get("runs_evaluated", 0) < r.get("runs_in_protocol", 0):
+        return f" ({r['runs_evaluated']} of {r['runs_in_protocol']} runs)"
+    return ""
 
 
 def write_results(results: Dict[str, dict], out_dir, label: str = "ours",
