@@ -1,0 +1,241 @@
+"""6-DoF pose of a query scan against its matched map submaps: a coarse yaw + translation sweep
+(bird's-eye occupancy cross-correlated by FFT at ``num_yaws`` headings), then GICP registration
+with ``small-gicp`` (the ``refine`` extra) from the best few hypotheses, scored by fitness (the
+share of query points with a map point within ``inlier_distance``) and inlier RMSE. A candidate
+whose best fitness is below ``min_fitness`` is a failed registration, and the next candidate match
+is tried."""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _small_gicp():
+    try:
+        import small_gicp
+    except ImportError:
+        raise ImportError("6-DoF refinement needs 'small-gicp' "
+                          "(pip install 'minkunext[refine]')") from None
+    return small_gicp
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Parameters of the sweep and the registration (metres, radians)."""
+
+    num_yaws: int = 36  # headings tried by the coarse sweep
+    yaw_tries: int = 3  # best sweep hypotheses registered per candidate
+    cell: float = 0.5  # bird's-eye cell of the sweep
+    radius: float = 40.0  # points within this XY range of their origin enter the sweep
+    max_offset: float = 20.0  # largest XY translation the sweep searches
+    coarse_voxel: float = 0.5  # downsampling / correspondence distance of the first GICP pass
+    coarse_distance: float = 2.0
+    fine_voxel: float = 0.2  # and of the second pass
+    fine_distance: float = 0.6
+    max_iterations: int = 40
+    inlier_distance: float = 0.3  # a query point with a map point this close is an inlier
+    min_fitness: float = 0.4  # below this a registration has failed
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("cell", "radius", "max_offset", "coarse_voxel", "coarse_distance",
+                     "fine_voxel", "fine_distance", "inlier_distance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a positive number, got {v!r}")
+        for name in ("num_yaws", "yaw_tries", "max_iterations", "num_threads"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v > 0):
+                raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+        if not 0.0 <= self.min_fitness <= 1.0:
+            raise ValueError(f"min_fitness: expected a share in [0, 1], got {self.min_fitness!r}")
+
+
+@dataclass
+class Refinement:
+    """The registration of a query against one candidate: ``transform`` [4, 4] maps query points
+    into the candidate's frame, ``pose`` [4, 4] into the world (candidate pose @ transform)."""
+
+    transform: np.ndarray
+    pose: np.ndarray
+    fitness: float
+    rmse: float
+    candidate: int = 0
+    yaw_init: float = 0.0
+    ok: bool = False
+    tried: List[Tuple[int, float]] = field(default_factory=list)  # (candidate, fitness) in order
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"ok": bool(self.ok), "candidate": int(self.candidate),
+                "fitness": round(float(self.fitness), 4), "rmse": round(float(self.rmse), 4),
+                "yaw_init_deg": round(float(np.degrees(self.yaw_init)), 2),
+                "pose": np.round(self.pose, 6).tolist(),
+                "tried": [[int(c), round(float(f), 4)] for c, f in self.tried],
+                "seconds": round(float(self.seconds), 4)}
+
+
+def _checked(points, name: str) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise ValueError(f"{name}: expected points [N, 3+], got shape {pts.shape}")
+    pts = pts[:, :3]
+    if len(pts) < 10:
+        raise ValueError(f"{name}: {len(pts)} points (empty or nearly empty cloud)")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{name}: contains NaN or Inf")
+    return np.ascontiguousarray(pts)
+
+
+def yaw_matrix(yaw: float, tx: float = 0.0, ty: float = 0.0) -> np.ndarray:
+    m = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    m[:2, :2] = [[c, -s], [s, c]]
+    m[:2, 3] = [tx, ty]
+    return m
+
+
+def _structure(xyz: np.ndarray) -> np.ndarray:
+    """XY of the points standing above the ground (the ground carries no heading)."""
+    from ..data.preprocess import ground_mask
+    try:
+        keep = ~ground_mask(xyz)
+    except (ValueError, np.linalg.LinAlgError):
+        keep = np.ones(len(xyz), bool)
+    pts = xyz[keep] if keep.sum() >= 10 else xyz
+    return pts[:, :2]
+
+
+def _bev(xy: np.ndarray, size: int, cell: float) -> np.ndarray:
+    idx = np.floor(xy / cell).astype(np.int64) + size // 2
+    ok = np.all((idx >= 0) & (idx < size), axis=1)
+    grid = np.zeros((size, size))
+    np.add.at(grid, (idx[ok, 0], idx[ok, 1]), 1.0)
+    return np.log1p(grid)
+
+
+def yaw_sweep(query: np.ndarray, target: np.ndarray, options: RefineOptions = RefineOptions()
+              ) -> List[Tuple[float, float, float, float]]:
+    """Coarse hypotheses (score, yaw, tx, ty), best first, one per heading: the query's
+    bird's-eye occupancy rotated by each of ``num_yaws`` headings and cross-correlated with the
+    target's over XY shifts up to ``max_offset``."""
+    o = options
+    q = _structure(_checked(query, "query"))
+    t = _structure(_checked(target, "target"))
+    q = q[np.linalg.norm(q, axis=1) <= o.radius]
+    t = t[np.linalg.norm(t, axis=1) <= o.radius + o.max_offset]
+    size = int(2 ** np.ceil(np.log2(2 * (o.radius + 2 * o.max_offset) / o.cell)))
+    tbev = _bev(t, size, o.cell)
+    tgrid, tenergy = np.fft.rfft2(tbev), float((tbev ** 2).sum())
+    reach = int(np.ceil(o.max_offset / o.cell))
+    shifts = np.r_[0:reach + 1, size - reach:size]
+    out = []
+    for yaw in np.arange(o.num_yaws) * (2 * np.pi / o.num_yaws):
+        c, s = np.cos(yaw), np.sin(yaw)
+        qg = _bev(q @ np.array([[c, s], [-s, c]]), size, o.cell)
+        corr = np.fft.irfft2(tgrid * np.conj(np.fft.rfft2(qg)), s=(size, size))
+        win = corr[np.ix_(shifts, shifts)]
+        i, j = np.unravel_index(int(np.argmax(win)), win.shape)
+        di, dj = shifts[i], shifts[j]
+        di, dj = (di - size if di > size // 2 else di), (dj - size if dj > size // 2 else dj)
+        norm = np.sqrt(float((qg ** 2).sum()) * tenergy)
+        out.append((float(win[i, j] / max(norm, 1e-12)), float(yaw), di * o.cell, dj * o.cell))
+    return sorted(out, key=lambda h: -h[0])
+
+
+def _fitness(tree, source: np.ndarray, transform: np.ndarray, inlier: float) -> Tuple[float, float]:
+    moved = source @ transform[:3, :3].T + transform[:3, 3]
+    d, _ = tree.query(moved, distance_upper_bound=inlier)
+    hit = np.isfinite(d)
+    fit = float(hit.mean())
+    rmse = float(np.sqrt(np.mean(d[hit] ** 2))) if hit.any() else float("inf")
+    return fit, rmse
+
+
+def register(query, target, init: Optional[np.ndarray] = None,
+             options: RefineOptions = RefineOptions()) -> Refinement:
+    """Register the metric ``query`` scan to the metric ``target`` cloud: from ``init`` [4, 4]
+    when given, else from the best ``yaw_tries`` hypotheses of :func:`yaw_sweep`; the result with
+    the highest fitness wins (``pose`` equals ``transform`` here)."""
+    sg = _small_gicp()
+    from scipy.spatial import cKDTree
+    t0 = time.perf_counter()
+    o = options
+    q, t = _checked(query, "query"), _checked(target, "target")
+    if init is not None:
+        init = np.asarray(init, dtype=np.float64)
+        if init.shape != (4, 4) or not np.isfinite(init).all():
+            raise ValueError(f"init: expected a finite 4x4 transform, got shape {init.shape}")
+        starts = [(init, float(np.arctan2(init[1, 0], init[0, 0])))]
+    else:
+        starts = [(yaw_matrix(y, tx, ty), y) for _, y, tx, ty in yaw_sweep(q, t, o)[:o.yaw_tries]]
+    tc, tc_tree = sg.preprocess_points(t, o.coarse_voxel, num_threads=o.num_threads)
+    tf, tf_tree = sg.preprocess_points(t, o.fine_voxel, num_threads=o.num_threads)
+    qc, _ = sg.preprocess_points(q, o.coarse_voxel, num_threads=o.num_threads)
+    qf, _ = sg.preprocess_points(q, o.fine_voxel, num_threads=o.num_threads)
+    check = cKDTree(tf.points()[:, :3])
+    src = qf.points()[:, :3]
+    best = None
+    for start, yaw in starts:
+        r = sg.align(tc, qc, tc_tree, init_T_target_source=start, registration_type="GICP",
+                     max_correspondence_distance=o.coarse_distance, num_threads=o.num_threads,
+                     max_iterations=o.max_iterations)
+        r = sg.align(tf, qf, tf_tree, init_T_target_source=r.T_target_source,
+                     registration_type="GICP", max_correspondence_distance=o.fine_distance,
+                     num_threads=o.num_threads, max_iterations=o.max_iterations)
+        T = np.array(r.T_target_source)
+        fit, rmse = _fitness(check, src, T, o.inlier_distance)
+        if best is None or fit > best.fitness:
+            best = Refinement(T, T, fit, rmse, yaw_init=yaw, ok=fit >= o.min_fitness)
+    best.seconds = time.perf_counter() - t0
+    best.tried = [(0, best.fitness)]
+    return best
+
+
+def refine_pose(query, candidates: Sequence[Tuple[np.ndarray, np.ndarray]],
+                options: RefineOptions = RefineOptions()) -> Refinement:
+    """Metric pose of ``query`` from its ranked candidate matches, each (metric points in the
+    submap's frame, submap pose [4, 4] to the world): the first candidate whose registration
+    reaches ``min_fitness`` gives the pose; when none does, the best one is returned with
+    ``ok=False``."""
+    if not len(candidates):
+        raise ValueError("candidates: no candidate match to register against")
+    t0 = time.perf_counter()
+    tried, best = [], None
+    for k, (points, pose) in enumerate(candidates):
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise ValueError(f"candidate {k}: expected a finite 4x4 pose, got shape {pose.shape}")
+        try:
+            r = register(query, points, options=options)
+        except ValueError as e:
+            if "query" in str(e):
+                raise
+            log.warning("candidate %d: %s", k, e)
+            tried.append((k, 0.0))
+            continue
+        r.candidate, r.pose = k, pose @ r.transform
+        tried.append((k, r.fitness))
+        if best is None or r.fitness > best.fitness:
+            best = r
+        if r.ok:
+            break
+        log.info("candidate %d: registration failed (fitness %.3f < %.3f), trying the next",
+                 k, r.fitness, options.min_fitness)
+    if best is None:
+        raise ValueError("candidates: none has a usable point cloud")
+    best.tried, best.seconds = tried, time.perf_counter() - t0
+    return best
+
+
+def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> Tuple[float, float]:
+    """(translation error in metres, rotation error in degrees) between two 4x4 poses."""
+    d = np.linalg.inv(np.asarray(truth, float)) @ np.asarray(estimate, float)
+    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    return float(np.linalg.norm(d[:3, 3])), float(angle)

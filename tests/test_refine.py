@@ -1,0 +1,138 @@
+"""6-DoF refinement: a generated scene seen from two poses is registered back to their known
+relative transform (large yaw included); failed registrations fall back to the next candidate;
+the real Velodyne and KITTI pairs when ../shared is present."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from metric_scene import metric_scene, scan_from, yaw_pose
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real absent")
+
+
+def _pose(xyz, rpy_deg) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
+    m[:3, 3] = xyz
+    return m
+
+
+@pytest.fixture(scope="module")
+def pair():
+    """(query scan, map scan, true transform query -> map) of one scene from two poses."""
+    scene = metric_scene(seed=3, density=2.0)
+    map_pose = _pose([5.0, 0.5, 1.7], [0.0, 0.0, 20.0])
+    query_pose = _pose([7.5, -0.5, 1.9], [2.0, -3.0, 170.0])
+    q = scan_from(scene, query_pose, max_range=35.0, seed=1)
+    m = scan_from(scene, map_pose, max_range=35.0, seed=2)
+    return q, m, np.linalg.inv(map_pose) @ query_pose
+
+
+def test_yaw_sweep_finds_the_heading(pair):
+    pytest.importorskip("small_gicp")
+    from minkunext.mapping.refine import yaw_sweep
+    q, m, truth = pair
+    score, yaw, tx, ty = yaw_sweep(q, m)[0]
+    true_yaw = np.arctan2(truth[1, 0], truth[0, 0])
+    assert abs((yaw - true_yaw + np.pi) % (2 * np.pi) - np.pi) <= np.radians(10)
+    assert np.hypot(tx - truth[0, 3], ty - truth[1, 3]) <= 1.5
+
+
+def test_register_recovers_a_known_6dof_transform(pair):
+    pytest.importorskip("small_gicp")
+    from minkunext.mapping.refine import pose_errors, register
+    q, m, truth = pair
+    r = register(q, m)
+    dt, dr = pose_errors(r.transform, truth)
+    assert r.ok and r.fitness > 0.7 and r.rmse < 0.1
+    assert dt < 0.05 and dr < 0.5, (dt, dr)
+
+
+def test_refine_pose_falls_back_to_the_next_candidate(pair):
+    pytest.importorskip("small_gicp")
+    from minkunext.mapping.refine import pose_errors, refine_pose
+    q, m, truth = pair
+    elsewhere = scan_from(metric_scene(seed=11, density=2.0), yaw_pose(0, 0, 0, 1.7), 35.0)
+    wrong_pose, right_pose = yaw_pose(100.0, 0, 0.3), yaw_pose(-20.0, 4.0, 1.0)
+    r = refine_pose(q, [(elsewhere, wrong_pose), (m, right_pose)])
+    assert [c for c, _ in r.tried] == [0, 1]
+    assert r.tried[0][1] < 0.4 <= r.tried[1][1]
+    assert r.ok and r.candidate == 1
+    dt, dr = pose_errors(r.pose, right_pose @ truth)
+    assert dt < 0.05 and dr < 0.5, (dt, dr)
+
+
+def test_refine_pose_reports_failure_when_no_candidate_registers(pair):
+    pytest.importorskip("small_gicp")
+    from minkunext.mapping.refine import refine_pose
+    q, _, _ = pair
+    others = [scan_from(metric_scene(seed=s, density=2.0), yaw_pose(0, 0, 0, 1.7), 35.0)
+              for s in (21, 22)]
+    r = refine_pose(q, [(o, np.eye(4)) for o in others])
+    assert not r.ok and len(r.tried) == 2 and r.fitness < 0.4
+
+
+def test_bad_input_is_named(pair):
+    pytest.importorskip("small_gicp")
+    from minkunext.mapping.refine import RefineOptions, refine_pose, register
+    q, m, _ = pair
+    with pytest.raises(ValueError, match="query: 0 points"):
+        register(np.zeros((0, 3)), m)
+    bad = q.copy()
+    bad[5, 2] = np.nan
+    with pytest.raises(ValueError, match="query: contains NaN"):
+        register(bad, m)
+    with pytest.raises(ValueError, match="init: expected a finite 4x4"):
+        register(q, m, init=np.eye(3))
+    with pytest.raises(ValueError, match="candidates: no candidate"):
+        refine_pose(q, [])
+    with pytest.raises(ValueError, match="candidate 0: expected a finite 4x4 pose"):
+        refine_pose(q, [(m, np.eye(3))])
+    with pytest.raises(ValueError, match="min_fitness"):
+        RefineOptions(min_fitness=1.5)
+
+
+def test_missing_small_gicp_names_the_extra(monkeypatch, pair):
+    from minkunext.mapping import refine
+    monkeypatch.setitem(sys.modules, "small_gicp", None)
+    with pytest.raises(ImportError, match=r"minkunext\[refine\]"):
+        refine.register(pair[0], pair[1])
+
+
+@needs_real
+@pytest.mark.shared_data
+def test_real_velodyne_pair_matches_its_known_transform():
+    pytest.importorskip("small_gicp")
+    pytest.importorskip("pypcd4")
+    from minkunext.data.readers import read_points
+    from minkunext.mapping.refine import pose_errors, register
+    d = REAL / "velodyne_pair"
+    a = read_points(d / "fastgicp_251370668.pcd")
+    b = read_points(d / "fastgicp_251371071.pcd")
+    truth = np.loadtxt(d / "fastgicp_relative.txt")  # maps the second scan into the first
+    r = register(b, a)
+    dt, dr = pose_errors(r.transform, truth)
+    assert r.ok and dt <= 0.2 and dr <= 1.0, (dt, dr)  # measured 0.03 m, 0.29 deg
+
+
+@needs_real
+@pytest.mark.shared_data
+def test_real_kitti_revisit_from_the_opposite_heading():
+    pytest.importorskip("small_gicp")
+    from minkunext.data.readers import read_points
+    from minkunext.mapping.refine import pose_errors, register
+    d = REAL / "kitti_revisit"
+    a, b = read_points(d / "000720.bin"), read_points(d / "001500.bin")
+    ab, ba = register(a, b), register(b, a)
+    assert ab.ok and ba.ok
+    yaw = np.degrees(np.arctan2(ab.transform[1, 0], ab.transform[0, 0]))
+    assert 140 <= abs(yaw) <= 160  # "about 150 degrees of yaw, 2.4 m apart"
+    assert 2.0 <= np.linalg.norm(ab.transform[:2, 3]) <= 2.8
+    dt, dr = pose_errors(ab.transform, np.linalg.inv(ba.transform))  # both ways agree
+    assert dt <= 0.1 and dr <= 0.5, (dt, dr)
