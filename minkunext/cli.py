@@ -369,7 +369,8 @@ def _cmd_index(args: argparse.Namespace) -> int:
     else:
         new, skipped = map_from_runs(model, args.runs, ckpt, args.subdir, args.csv, opts, frame,
                                      batch_size=args.batch_size, device=args.device,
-                                     skip_bad=args.skip_bad, progress=True)
+                                     skip_bad=args.skip_bad, progress=True,
+                                     num_points=args.num_points)
     pm = add_to_map(existing, new)
     pm.save(out)
     for s in skipped:
@@ -564,6 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subdir", default="pointcloud_20m", help="submap folder of each run")
     p.add_argument("--csv", default="pointcloud_locations_20m.csv", help="location CSV of each run")
     p.add_argument("--frame", help="submap frame JSON / build record, for runs without a record")
+    p.add_argument("--num-points", type=int, default=None,
+                   help="points per submap for runs without a build record (default 4096)")
     p.add_argument("--kind", default="flat", choices=["flat", "ivfpq"])
     p.add_argument("--nlist", type=int, default=0, help="IVF-PQ lists (0: about 4 sqrt(N))")
     p.add_argument("--nprobe", type=int, default=16)

@@ -1,0 +1,169 @@
+"""Localisation: query scans -> the top-k map entries (position, descriptor distance, source).
+
+Raw metric scans go through the map's :class:`~minkunext.data.frame.SubmapFrame` (the one the
+map's submaps were made in); benchmark submaps are used as they are. The result keeps the matched
+map entries so that a 6-DoF refinement can register the query against their source submaps.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+from torch import nn
+
+from ..data.frame import SubmapFrame
+from ..data.pnv.layout import PathLike, read_submap
+from ..data.readers import read_points
+from ..embedding import embed_clouds
+from .map import PlaceMap, model_identity
+
+
+@dataclass
+class Match:
+    """One map entry matched to a query (``index`` is its row in the map)."""
+    rank: int
+    index: int
+    distance: float
+    northing: float
+    easting: float
+    source: str
+    yaw_deg: Optional[float] = None  # Scan Context: relative yaw from the best column shift
+
+
+@dataclass
+class Localization:
+    query: str
+    matches: List[Match]
+    timings: Dict[str, float] = field(default_factory=dict)  # seconds: preprocess, embed, search
+
+    def to_dict(self) -> dict:
+        return {"query": self.query, "matches": [asdict(m) for m in self.matches],
+                "timings_s": dict(self.timings)}
+
+
+def check_model(place_map: PlaceMap, model: nn.Module) -> None:
+    """Refuse a model other than the one the map was built with (name, config, weights)."""
+    ident = model_identity(model)
+    want = place_map.meta["model"]
+    for key in ("name", "config", "weights_sha256"):
+        if ident[key] != want.get(key):
+            what = "weights" if key == "weights_sha256" else key
+            raise ValueError(f"model: its {what} differ from the map's model {want.get('name')!r}"
+                             + (f" (checkpoint {want['checkpoint']})" if want.get("checkpoint")
+                                else "") + "; localize with the model the map was built with")
+    dim = int(getattr(model, "descriptor_dim", -1))
+    if dim != place_map.meta["descriptor_dim"]:
+        raise ValueError(f"model: descriptor size {dim}, the map holds "
+                         f"{place_map.meta['descriptor_dim']}")
+
+
+def map_frame(place_map: PlaceMap, frame: Optional[SubmapFrame] = None) -> SubmapFrame:
+    """The frame raw queries go through: the map's; ``frame`` only where the map has none."""
+    recorded = place_map.meta.get("frame")
+    if recorded is not None:
+        f = SubmapFrame.from_dict(recorded)
+        if frame is not None and frame.to_dict() != recorded:
+            raise ValueError(f"frame: the map's submaps were made in {recorded}, not in the frame "
+                             f"given {frame.to_dict()}")
+        return f
+    if frame is None:
+        raise ValueError("map: records no submap frame (built from submaps without a build "
+                         "record), so raw scans cannot be put into it; give the frame "
+                         "(--frame) or query with benchmark submaps")
+    return frame
+
+
+def load_query(path: PathLike, raw: bool, frame: Optional[SubmapFrame],
+               num_points: Optional[int] = 4096, fmt: Optional[str] = None) -> np.ndarray:
+    """A query cloud in the map's normalised frame; errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: query scan not found")
+    if not raw:
+        return read_submap(path, num_points)
+    pts = read_points(path, fmt)
+    if len(pts) == 0:
+        raise ValueError(f"{path}: empty scan (no points)")
+    try:
+        return frame.apply(pts)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def localize(place_map: PlaceMap, model: nn.Module, clouds: Sequence[np.ndarray],
+             names: Optional[Sequence[str]] = None, k: int = 5, rerank: Optional[int] = None,
+             device=None) -> List[Localization]:
+    """Top-``k`` map entries of each normalised query cloud [4096, 3] (one at a time, timed)."""
+    check_model(place_map, model)
+    names = list(names) if names is not None else [f"query {i}" for i in range(len(clouds))]
+    out = []
+    for name, cloud in zip(names, clouds):
+        t0 = time.perf_counter()
+        try:
+            desc = embed_clouds(model, [cloud], batch_size=1, device=device)
+        except ValueError as e:
+            raise ValueError(f"{name}: {e}") from None
+        if not np.isfinite(desc).all():
+            raise ValueError(f"{name}: the model gives a non-finite descriptor")
+        t1 = time.perf_counter()
+        out.append(_matches(place_map, name, desc, k, rerank))
+        out[-1].timings = {"embed": t1 - t0, "search": time.perf_counter() - t1}
+    return out
+
+
+def _matches(place_map: PlaceMap, name: str, desc: np.ndarray, k: int,
+             rerank: Optional[int]) -> Localization:
+    dist, idx, shift = place_map.search(desc, k, rerank)
+    sectors = place_map.meta["retrieval"].get("sectors")
+    ms = []
+    for r, (d, i) in enumerate(zip(dist[0], idx[0])):
+        i = int(i)
+        yaw = None
+        if shift is not None:
+            yaw = float(shift[0, r]) * 360.0 / sectors
+        ms.append(Match(r + 1, i, float(d), float(place_map.positions[i, 0]),
+                        float(place_map.positions[i, 1]), place_map.sources[i], yaw))
+    return Localization(name, ms)
+
+
+def localize_files(place_map: PlaceMap, model: nn.Module, files: Sequence[PathLike],
+                   raw: bool, k: int = 5, rerank: Optional[int] = None,
+                   frame: Optional[SubmapFrame] = None, skip_bad: bool = False,
+                   device=None, fmt: Optional[str] = None) -> Tuple[List[Localization], List[str]]:
+    """Localise query files (raw metric scans with ``raw``, else benchmark submaps); returns
+    (results, messages of the skipped files)."""
+    check_model(place_map, model)
+    fr = map_frame(place_map, frame) if raw else None
+    num_points = place_map.meta.get("num_points", 4096)
+    results, skipped = [], []
+    for f in files:
+        t0 = time.perf_counter()
+        try:
+            cloud = load_query(f, raw, fr, num_points, fmt)
+        except (ValueError, FileNotFoundError) as e:
+            if not skip_bad:
+                raise
+            skipped.append(str(e))
+            continue
+        t1 = time.perf_counter()
+        res = localize(place_map, model, [cloud], [str(f)], k, rerank, device)[0]
+        res.timings = {"preprocess": t1 - t0, **res.timings}
+        results.append(res)
+    return results, skipped
+
+
+def results_table(results: Sequence[Localization]) -> str:
+    """A plain-text table: one row per (query, match)."""
+    lines = [f"{'query':40s} {'rank':>4s} {'distance':>10s} {'northing':>12s} {'easting':>12s}"
+             f"  source"]
+    for res in results:
+        q = res.query if len(res.query) <= 40 else "..." + res.query[-37:]
+        for m in res.matches:
+            yaw = f"  yaw {m.yaw_deg:.0f} deg" if m.yaw_deg is not None else ""
+            lines.append(f"{q:40s} {m.rank:4d} {m.distance:10.4f} {m.northing:12.2f} "
+                         f"{m.easting:12.2f}  {m.source}{yaw}")
+            q = ""
+    return "\n".join(lines)
