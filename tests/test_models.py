@@ -6,8 +6,8 @@ import torch
 from minkunext import embed_clouds
 from minkunext.data.toy import street_batch
 from minkunext.models import (CheckpointError, MinkNeXtBlock, create_model, list_models,
-                              load_pretrained, model_entry, save_checkpoint)
-from minkunext.sparse import collate
+                              load_pretrained, model_config, model_entry, save_checkpoint)
+from minkunext.sparse import LayerNorm, collate
 
 from conftest import random_cells
 
@@ -48,11 +48,37 @@ def test_every_model_forward_backward(name):
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
 
 
-def test_ablation_metadata():
-    names = list_models("ablation")
-    assert "minkunext-ablation-g3.2" in names and len(names) == 16
-    assert model_entry("minkunext-ablation-g3.2").oxford_ar1 == 96.3
-    assert model_entry("minkunext").oxford_ar1 == 97.5
+# The paper's Oxford AR@1 along its ablation path, and sizes (REFERENCE.md), as literals.
+PAPER_OXFORD_AR1 = {"minkunext": 97.5, "minkunext-ablation-g1.1": 92.2,
+                    "minkunext-ablation-g1.3": 92.8, "minkunext-ablation-g2.2": 93.3,
+                    "minkunext-ablation-g3.2": 96.3, "minkunext-ablation-g4": 92.8,
+                    "minkunext-ablation-r3.2": 97.0, "minkunext-ablation-r4": 97.4,
+                    "minkunext-ablation-r5.3": 97.5, "minkloc3dv2": 96.3}
+ABLATION_STEPS = ["g1.1", "g1.2", "g1.3", "g2.1", "g2.2", "g3.1", "g3.2", "g4", "r1", "r2", "r3.1",
+                  "r3.2", "r4", "r5.1", "r5.2", "r5.3"]
+
+
+def test_registry_paper_numbers_match_the_reference():
+    assert list_models("ablation") == sorted(f"minkunext-ablation-{s}" for s in ABLATION_STEPS)
+    for name in list_models():
+        assert model_entry(name).oxford_ar1 == PAPER_OXFORD_AR1.get(name), name
+    assert model_entry("minkunext").published_params == 39_764_449
+    assert model_entry("minkloc3dv2").published_params == 2_660_000
+
+
+def test_ablation_configs_follow_the_paper():
+    """The knobs each step of the path turns (REFERENCE.md, "Ablation variants")."""
+    cfg = {s: model_config(f"minkunext-ablation-{s}") for s in ABLATION_STEPS}
+    assert cfg["g1.1"]["layers"] == (2, 3, 4, 6, 2, 2, 2, 2) and cfg["g1.2"]["layers"] == (2,) * 8
+    assert [cfg[s]["planes"][4:] for s in ("g1.3", "g2.1", "g2.2")] == [
+        (128, 128, 96, 96), (128, 128, 128, 128), (192, 192, 128, 128)]
+    assert [cfg[s]["num_skips"] for s in ("g2.2", "g3.1", "g3.2")] == [4, 2, 3]
+    assert (cfg["g4"]["stem_kernel"], cfg["g4"]["stem_stride"]) == (4, 4)
+    assert [cfg[s]["block"] for s in ("g3.2", "r1", "r2")] == ["basic", "bottleneck", "minknext"]
+    assert cfg["r3.2"]["block_options"]["activation"] == "gelu"
+    assert cfg["r4"]["block_options"]["norm"] == "layer"
+    assert [cfg[s]["block_options"]["first_kernel"] for s in ("r5.1", "r5.2", "r5.3")] == [5, 7, 1]
+    assert cfg["r5.3"] == model_config("minkunext")
 
 
 def test_unknown_name_and_bad_override():
@@ -72,15 +98,60 @@ def test_empty_cloud_is_an_error():
         embed_clouds(model, [clouds[0], np.zeros((0, 3))])
 
 
-def test_minknext_block_structure():
-    blk = MinkNeXtBlock(8, 16)
-    assert tuple(blk.conv.weight.shape) == (1, 8, 16)
+def _dense_conv(coords, feats, weight, k):
+    """Reference submanifold conv: out[o] = sum_i in[o + offset_i] @ W[i], offsets x fastest."""
+    r = (k - 1) // 2
+    rows = {tuple(c): n for n, c in enumerate(coords.tolist())}
+    out = torch.zeros(len(coords), weight.shape[2], dtype=feats.dtype)
+    for i in range(k ** 3):
+        off = (i % k - r, (i // k) % k - r, i // (k * k) - r)
+        for o, c in enumerate(coords.tolist()):
+            src = rows.get((c[0], c[1] + off[0], c[2] + off[1], c[3] + off[2]))
+            if src is not None:
+                out[o] += feats[src] @ weight[i]
+    return out
+
+
+def _minknext_reference(blk, x):
+    """The MinkNeXt block of REFERENCE.md written out with dense ops from the block's weights."""
+    from torch.nn import functional as F
+    c = x.coords
+
+    def ln(m, f):
+        return F.layer_norm(f, (f.shape[1],), m.weight, m.bias, m.eps)
+
+    y = F.gelu(ln(blk.norm, x.feats @ blk.conv.weight[0]))
+    y = F.gelu(ln(blk.norm1, _dense_conv(c, y, blk.pwconv1.weight, 3)))
+    y = ln(blk.norm2, _dense_conv(c, y, blk.pwconv2.weight, 3))
+    if blk.downsample is None:
+        res = x.feats
+    else:
+        res = blk.downsample[1].bn(x.feats @ blk.downsample[0].weight[0])
+    return F.gelu(y + res)
+
+
+@pytest.mark.parametrize("cin", [8, 16])
+def test_minknext_block_equals_a_dense_reference(cin):
+    torch.manual_seed(0)
+    blk = MinkNeXtBlock(cin, 16).double().eval()
+    assert tuple(blk.conv.weight.shape) == (1, cin, 16)
     assert tuple(blk.pwconv1.weight.shape) == (27, 16, 64)
     assert tuple(blk.pwconv2.weight.shape) == (27, 64, 16)
-    assert blk.downsample is not None and MinkNeXtBlock(16, 16).downsample is None
-    x = random_cells(np.random.default_rng(0), (20, 5), channels=8, dtype=torch.float32)
-    # GELU after the residual sum: outputs can be negative but not below GELU's minimum
-    assert blk(x).feats.min() >= -0.17
+    assert (blk.downsample is None) == (cin == 16)
+    with torch.no_grad():
+        for m in blk.modules():  # non-trivial norm parameters and running statistics
+            if isinstance(m, (torch.nn.BatchNorm1d, LayerNorm)):
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.uniform_(-0.3, 0.3)
+                m.running_var.uniform_(0.5, 2.0)
+    x = random_cells(np.random.default_rng(0), (30, 25), extent=3, channels=cin)
+    with torch.no_grad():
+        out = blk(x)
+        ref = _minknext_reference(blk, x)
+    assert out.cset is x.cset
+    assert torch.allclose(out.feats, ref, rtol=1e-10, atol=1e-12)
 
 
 def test_pooling_is_in_batch_order():

@@ -1,11 +1,5 @@
-"""Checkpoints: the authors' MinkowskiEngine state_dicts and our own format.
-
-Authors' layout (MinkUNeXt as released): convolution kernels are ``<module>.kernel`` of shape
-(k^3, Cin, Cout), except k=1 stride-1 kernels stored 2-D (Cin, Cout); ``final.bias`` is (1, Cout);
-BatchNorm keys are ``<module>.bn.*``; LayerNorm keys ``<module>.{weight,bias}``; ``GeM_pool.p``.
-Our modules carry the same names with ``weight`` for ``kernel``, so the mapping is a rename plus a
-reshape of the 2-D kernels. ``convtr7p2s2``, ``bntr7`` and ``block8`` are in the released weights
-but never called by its forward; they are dropped.
+"""Checkpoints: our own format, and the authors' released state_dicts through the reader their
+model family registers (``ModelEntry.authors_checkpoint``; MinkUNeXt's is in ``minkunext.py``).
 """
 from __future__ import annotations
 
@@ -20,11 +14,10 @@ from torch import nn
 
 from .. import __version__
 from ..atomic import atomic_write_bytes
-from .registry import create_model, model_config
+from .registry import create_model, model_entry
 
 FORMAT = "minkunext-checkpoint"
 FORMAT_VERSION = 1
-_UNUSED = ("convtr7p2s2.", "bntr7.", "block8.")
 
 StateSource = Union[str, os.PathLike, Mapping[str, torch.Tensor]]
 
@@ -52,61 +45,6 @@ def _unwrap(obj: Any, where: str) -> Dict[str, torch.Tensor]:
     if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise CheckpointError(f"{where}: expected a state_dict of tensors")
     return {re.sub(r"^module\.", "", k): v for k, v in obj.items()}
-
-
-def _kernel_width(sd: Mapping[str, torch.Tensor], key: str) -> Optional[int]:
-    t = sd.get(key)
-    return None if t is None else int(t.shape[-1])
-
-
-def infer_minkunext_config(sd: Mapping[str, torch.Tensor], name: str = "minkunext") -> Dict[str, Any]:
-    """Channel widths, stage depths and descriptor size of an authors' state_dict."""
-    cfg = model_config(name)
-    if "conv0p1s1.kernel" not in sd or "final.kernel" not in sd:
-        raise CheckpointError("state_dict: no 'conv0p1s1.kernel' / 'final.kernel': not a "
-                              "MinkUNeXt checkpoint in the authors' layout")
-    stem = sd["conv0p1s1.kernel"]
-    stem = stem if stem.dim() == 3 else stem.unsqueeze(0)
-    cfg["in_channels"], cfg["init_dim"] = int(stem.shape[1]), int(stem.shape[2])
-    cfg["stem_kernel"] = round(stem.shape[0] ** (1 / 3))
-    planes, layers = list(cfg["planes"]), list(cfg["layers"])
-    for i in range(8):
-        first = _kernel_width(sd, f"block{i + 1}.0.conv.kernel") or _kernel_width(
-            sd, f"block{i + 1}.0.conv1.kernel")
-        if first is not None:
-            planes[i] = first
-            layers[i] = len({int(m.group(1)) for k in sd
-                             if (m := re.match(rf"block{i + 1}\.(\d+)\.", k))})
-    for j in range(4):
-        w = _kernel_width(sd, f"convtr{4 + j}p{16 // 2 ** j}s2.kernel")
-        if w is not None:
-            planes[4 + j] = w
-    cfg["planes"], cfg["layers"] = tuple(planes), tuple(layers)
-    cfg["descriptor_dim"] = int(sd["final.kernel"].shape[-1])
-    pw = sd.get("block1.0.pwconv1.kernel")
-    if pw is not None and cfg.get("block") == "minknext":
-        opts = dict(cfg.get("block_options") or {})
-        opts["expansion"] = int(pw.shape[2]) // int(pw.shape[1])
-        first = sd["block1.0.conv.kernel"]
-        opts["first_kernel"] = 1 if first.dim() == 2 else round(first.shape[0] ** (1 / 3))
-        cfg["block_options"] = opts
-    return cfg
-
-
-def authors_to_ours(sd: Mapping[str, torch.Tensor], model: nn.Module) -> Dict[str, torch.Tensor]:
-    """Rename / reshape an authors' state_dict onto ``model``'s keys (unused modules dropped)."""
-    ours = model.state_dict()
-    used_prefixes = {k.split(".")[0] for k in ours}
-    out: Dict[str, torch.Tensor] = {}
-    for key, value in sd.items():
-        if key.startswith(_UNUSED) and key.split(".")[0] not in used_prefixes:
-            continue
-        new = key[: -len(".kernel")] + ".weight" if key.endswith(".kernel") else key
-        target = ours.get(new)
-        if target is not None and key.endswith(".kernel") and value.dim() == 2 and target.dim() == 3:
-            value = value.unsqueeze(0)  # MinkowskiEngine stores k=1 kernels 2-D
-        out[new] = value
-    return out
 
 
 def check_and_load(model: nn.Module, sd: Mapping[str, torch.Tensor], where: str) -> None:
@@ -143,12 +81,16 @@ def load_pretrained(source: StateSource, name: Optional[str] = None) -> nn.Modul
         return model
     sd = _unwrap(obj, where)
     name = name or "minkunext"
+    reader = model_entry(name).authors_checkpoint
+    if reader is None:
+        raise CheckpointError(f"{where}: not a minkunext checkpoint, and model {name!r} has no "
+                              "reader for its authors' state_dicts")
     try:
-        cfg = infer_minkunext_config(sd, name)
+        cfg = reader.infer_config(sd, name)
     except CheckpointError as e:
         raise CheckpointError(f"{where}: {e}") from None
     model = create_model(name, **cfg)
-    check_and_load(model, authors_to_ours(sd, model), where)
+    check_and_load(model, reader.convert(sd, model), where)
     return model
 
 

@@ -3,6 +3,8 @@
 Bottom-up: stem conv (k=5) + BN + ReLU, then per level conv k2 s2 + BN + ReLU + blocks. Top-down:
 conv k1 on the last level to ``feature_size``, then ``num_top_down`` times a transposed conv k2 s2
 onto the encoder's cells of the finer level plus a k1 lateral projection of that level.
+
+This module registers ``minkloc3dv2`` and ``minkloc3d``.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from ..sparse import BatchNorm, Conv3d, ConvTranspose3d, ReLU, SparseTensor
 from .blocks import make_block
 from .gem import GeM
 from .init import initialise_
+from .registry import ModelEntry, register
 
 
 class MinkFPN(nn.Module):
@@ -70,3 +73,15 @@ class MinkFPN(nn.Module):
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
         return self.pool(self.features(x))
+
+
+register(ModelEntry("minkloc3dv2", MinkFPN,
+                    dict(planes=(64, 128, 64, 32), layers=(1, 1, 1, 1), num_top_down=2,
+                         conv0_kernel=5, block="eca", descriptor_dim=256),
+                    "MinkLoc3Dv2: FPN of ECA basic blocks, GeM, 256-d", oxford_ar1=96.3,
+                    published_params=2_660_000, tags=("peer",)))
+register(ModelEntry("minkloc3d", MinkFPN,
+                    dict(planes=(32, 64, 64), layers=(1, 1, 1), num_top_down=1, conv0_kernel=5,
+                         block="basic", descriptor_dim=256),
+                    "MinkLoc3D: FPN of basic blocks, GeM, 256-d", published_params=1_060_000,
+                    tags=("peer",)))

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .registry import ModelEntry, register
+
 _EPS_HEIGHT = 1e-3  # added to heights so that a bin whose highest point is the lowest one counts
 
 
@@ -164,3 +166,10 @@ class ScanContext(nn.Module):
     def retrieval_config(self) -> dict:
         return {"kind": "scan_context", "rings": self.rings, "sectors": self.sectors,
                 "num_candidates": self.num_candidates}
+
+
+register(ModelEntry("scan_context", ScanContext,
+                    dict(rings=20, sectors=60, max_radius=1.0, quantization_size=0.01,
+                         num_candidates=50),
+                    "Scan Context (training-free baseline): ring key + 20x60 polar height grid",
+                    tags=("baseline",)))
