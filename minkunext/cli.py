@@ -201,7 +201,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print("[4/4] evaluating (PointNetVLAD protocol, 25 m) ...")
     methods = {}
     for name, model in ((f"{cfg.model} trained ({args.config} preset)", trained),
-                        (f"{cfg.model} untrained (same size)", untrained)):
+                        (f"{cfg.model} untrained (same size)", untrained),
+                        ("Scan Context (training-free)", create_model("scan_context"))):
         r = evaluate_area(model, out, area, batch_size=16, progress=False)
         methods[name] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n")}
     methods["occupancy grid (training-free)"] = {
