@@ -132,7 +132,29 @@ def test_real_kitti_revisit_from_the_opposite_heading():
     ab, ba = register(a, b), register(b, a)
     assert ab.ok and ba.ok
     yaw = np.degrees(np.arctan2(ab.transform[1, 0], ab.transform[0, 0]))
-    assert 140 <= abs(yaw) <= 160  # "about 150 degrees of yaw, 2.4 m apart"
+    assert 140 <= abs(yaw) <= 160  # "about 150 degrees of yaw, 2.4 m apart" (no GT pose: the
+    # rows 720 and 1500 of poses_subset.csv lie 220 m apart); measured 148.6 deg, 2.48 m
     assert 2.0 <= np.linalg.norm(ab.transform[:2, 3]) <= 2.8
     dt, dr = pose_errors(ab.transform, np.linalg.inv(ba.transform))  # both ways agree
     assert dt <= 0.1 and dr <= 0.5, (dt, dr)
+
+
+@needs_real
+@pytest.mark.shared_data
+def test_real_kitti00_pair_turned_150_degrees_matches_ground_truth():
+    pytest.importorskip("small_gicp")
+    import importlib.util
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "refine.py"
+    spec = importlib.util.spec_from_file_location("_bench_refine", bench)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    kitti00_truth = mod.kitti00_truth  # GT poses in the Velodyne frame (sequence 00's Tr)
+    from minkunext.data.readers import read_points
+    from minkunext.mapping.refine import pose_errors, register, yaw_matrix
+    poses = kitti00_truth(REAL, (0, 15))
+    turn = yaw_matrix(np.radians(150.0))  # a revisit from the opposite heading, truth known
+    query = read_points(REAL / "kitti00" / "000015.bin")[:, :3] @ turn[:3, :3].T
+    r = register(query, read_points(REAL / "kitti00" / "000000.bin"))
+    truth = np.linalg.inv(poses[0]) @ poses[15] @ np.linalg.inv(turn)  # 11.7 m apart
+    dt, dr = pose_errors(r.transform, truth)
+    assert r.ok and dt <= 0.2 and dr <= 1.0, (dt, dr)  # measured 0.06 m, 0.09 deg

@@ -101,9 +101,12 @@ def yaw_matrix(yaw: float, tx: float = 0.0, ty: float = 0.0) -> np.ndarray:
     return m
 
 
-def _structure(xyz: np.ndarray) -> np.ndarray:
-    """XY of the points standing above the ground (the ground carries no heading)."""
-    from ..data.preprocess import ground_mask
+def _structure(xyz: np.ndarray, cell: float) -> np.ndarray:
+    """XY of the points standing above the ground (the ground carries no heading), one a
+    ``cell / 2`` voxel."""
+    from ..data.preprocess import ground_mask, pack_cells
+    _, first = np.unique(pack_cells(np.floor(xyz / (cell / 2)).astype(np.int64)), return_index=True)
+    xyz = xyz[first]
     try:
         keep = ~ground_mask(xyz)
     except (ValueError, np.linalg.LinAlgError):
@@ -115,9 +118,8 @@ def _structure(xyz: np.ndarray) -> np.ndarray:
 def _bev(xy: np.ndarray, size: int, cell: float) -> np.ndarray:
     idx = np.floor(xy / cell).astype(np.int64) + size // 2
     ok = np.all((idx >= 0) & (idx < size), axis=1)
-    grid = np.zeros((size, size))
-    np.add.at(grid, (idx[ok, 0], idx[ok, 1]), 1.0)
-    return np.log1p(grid)
+    grid = np.bincount(idx[ok, 0] * size + idx[ok, 1], minlength=size * size)
+    return np.log1p(grid.reshape(size, size).astype(np.float64))
 
 
 def yaw_sweep(query: np.ndarray, target: np.ndarray, options: RefineOptions = RefineOptions()
@@ -126,11 +128,12 @@ def yaw_sweep(query: np.ndarray, target: np.ndarray, options: RefineOptions = Re
     bird's-eye occupancy rotated by each of ``num_yaws`` headings and cross-correlated with the
     target's over XY shifts up to ``max_offset``."""
     o = options
-    q = _structure(_checked(query, "query"))
-    t = _structure(_checked(target, "target"))
+    q = _structure(_checked(query, "query"), o.cell)
+    t = _structure(_checked(target, "target"), o.cell)
     q = q[np.linalg.norm(q, axis=1) <= o.radius]
     t = t[np.linalg.norm(t, axis=1) <= o.radius + o.max_offset]
-    size = int(2 ** np.ceil(np.log2(2 * (o.radius + 2 * o.max_offset) / o.cell)))
+    # circular correlation without wrap-around for shifts up to max_offset
+    size = int(2 ** np.ceil(np.log2(2 * (o.radius + o.max_offset) / o.cell + 2)))
     tbev = _bev(t, size, o.cell)
     tgrid, tenergy = np.fft.rfft2(tbev), float((tbev ** 2).sum())
     reach = int(np.ceil(o.max_offset / o.cell))
@@ -161,8 +164,9 @@ def _fitness(tree, source: np.ndarray, transform: np.ndarray, inlier: float) -> 
 def register(query, target, init: Optional[np.ndarray] = None,
              options: RefineOptions = RefineOptions()) -> Refinement:
     """Register the metric ``query`` scan to the metric ``target`` cloud: from ``init`` [4, 4]
-    when given, else from the best ``yaw_tries`` hypotheses of :func:`yaw_sweep`; the result with
-    the highest fitness wins (``pose`` equals ``transform`` here)."""
+    when given, else from the best ``yaw_tries`` hypotheses of :func:`yaw_sweep`, each through a
+    coarse GICP pass; the best of those goes through the fine pass (``pose`` equals ``transform``
+    here)."""
     sg = _small_gicp()
     from scipy.spatial import cKDTree
     t0 = time.perf_counter()
@@ -176,23 +180,25 @@ def register(query, target, init: Optional[np.ndarray] = None,
     else:
         starts = [(yaw_matrix(y, tx, ty), y) for _, y, tx, ty in yaw_sweep(q, t, o)[:o.yaw_tries]]
     tc, tc_tree = sg.preprocess_points(t, o.coarse_voxel, num_threads=o.num_threads)
-    tf, tf_tree = sg.preprocess_points(t, o.fine_voxel, num_threads=o.num_threads)
     qc, _ = sg.preprocess_points(q, o.coarse_voxel, num_threads=o.num_threads)
-    qf, _ = sg.preprocess_points(q, o.fine_voxel, num_threads=o.num_threads)
-    check = cKDTree(tf.points()[:, :3])
-    src = qf.points()[:, :3]
-    best = None
+    coarse_check = cKDTree(tc.points()[:, :3])
+    ranked = []  # every start through the coarse pass, scored at the coarse inlier distance
     for start, yaw in starts:
         r = sg.align(tc, qc, tc_tree, init_T_target_source=start, registration_type="GICP",
                      max_correspondence_distance=o.coarse_distance, num_threads=o.num_threads,
                      max_iterations=o.max_iterations)
-        r = sg.align(tf, qf, tf_tree, init_T_target_source=r.T_target_source,
-                     registration_type="GICP", max_correspondence_distance=o.fine_distance,
-                     num_threads=o.num_threads, max_iterations=o.max_iterations)
         T = np.array(r.T_target_source)
-        fit, rmse = _fitness(check, src, T, o.inlier_distance)
-        if best is None or fit > best.fitness:
-            best = Refinement(T, T, fit, rmse, yaw_init=yaw, ok=fit >= o.min_fitness)
+        fit, _ = _fitness(coarse_check, qc.points()[:, :3], T, o.coarse_voxel)
+        ranked.append((fit, T, yaw))
+    _, T, yaw = max(ranked, key=lambda x: x[0])
+    tf, tf_tree = sg.preprocess_points(t, o.fine_voxel, num_threads=o.num_threads)
+    qf, _ = sg.preprocess_points(q, o.fine_voxel, num_threads=o.num_threads)
+    r = sg.align(tf, qf, tf_tree, init_T_target_source=T, registration_type="GICP",
+                 max_correspondence_distance=o.fine_distance, num_threads=o.num_threads,
+                 max_iterations=o.max_iterations)
+    T = np.array(r.T_target_source)
+    fit, rmse = _fitness(cKDTree(tf.points()[:, :3]), qf.points()[:, :3], T, o.inlier_distance)
+    best = Refinement(T, T, fit, rmse, yaw_init=yaw, ok=fit >= o.min_fitness)
     best.seconds = time.perf_counter() - t0
     best.tried = [(0, best.fitness)]
     return best
