@@ -115,33 +115,19 @@ def _print_synth_stats(st: dict) -> None:
 
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    import numpy as np
-
-    from .data.readers import read_kitti_poses, read_pose_csv
-    from .data.submaps import KITTI_CAM_TO_ZUP, KITTI_VELO_TO_CAM, SubmapOptions, build_submaps
-    scans = sorted(p for p in Path(args.scans).iterdir()
-                   if p.suffix.lower() in (".bin", ".pcd", ".ply", ".las", ".laz", ".npy"))
-    if not scans:
-        raise FileNotFoundError(f"{args.scans}: no scan files (.bin .pcd .ply .las .laz .npy)")
-    if args.poses.endswith(".csv"):
-        times, poses = read_pose_csv(args.poses)
-    else:
-        poses = read_kitti_poses(args.poses)
-        times = np.arange(len(poses))
-    if args.frames_from_names:  # keep the poses of the scans present (KITTI: names = frames)
-        idx = [int(p.stem.split(".")[0]) for p in scans]
-        if max(idx) >= len(poses):
-            raise ValueError(f"{args.poses}: {len(poses)} poses but scan {max(idx)} exists")
-        poses, times = poses[idx], np.asarray(times)[idx]
-    calib = (KITTI_VELO_TO_CAM, KITTI_CAM_TO_ZUP) if args.kitti else (None, None)
-    opts = SubmapOptions(length=args.length, spacing=args.spacing, crop=args.crop)
-    loc = build_submaps(scans, poses, args.out, args.run, timestamps=[
-        str(int(round(t * 1e6))) for t in times], options=opts, sensor_to_world=calib[0],
-        world_fix=calib[1], csv_name=args.csv, subdir=args.subdir, skip_bad=args.skip_bad)
-    print(f"{len(loc)} submaps -> {Path(args.out) / args.run / args.subdir}, "
-          f"{Path(args.out) / args.run / args.csv}")
+    from .data.frame import SubmapFrame
+    from .data.submaps import SubmapOptions, prepare_run
+    opts = SubmapOptions(length=args.length, spacing=args.spacing,
+                         frame=SubmapFrame(crop=args.crop, scale=_scale_arg(args.scale)))
+    r = prepare_run(args.scans, args.poses, args.out, args.run, options=opts, kitti=args.kitti,
+                    frames_from_names=args.frames_from_names, fmt=args.format,
+                    csv_name=args.csv, subdir=args.subdir, skip_bad=args.skip_bad,
+                    rebuild=args.rebuild)
+    if r["no_return"]:
+        print(f"dropped {r['no_return']} no-return points at (0, 0, 0) of {r['points']} read")
+    loc = r["locations"]
+    print(f"{len(loc)} submaps -> {r['record'].parent / args.subdir}, "
+          f"{r['record'].parent / args.csv} (options and frame in {r['record']})")
     return 0
 
 
@@ -521,7 +507,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", default="pointcloud_locations_20m.csv")
     p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")
     p.add_argument("--frames-from-names", action="store_true",
-                   help="scan file names are frame numbers into the pose list")
+                   help="scan file names are frame numbers (the pose CSV's frame column, or "
+                   "the line of a KITTI pose file)")
+    p.add_argument("--scale", default="crop", help="metres mapped to 1: 'crop' (the crop; "
+                   "fixed cell size), 'max' (per submap, as the benchmark) or a number")
+    p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
+                   help=".bin layout of the scans where it cannot be told from the file")
+    p.add_argument("--rebuild", action="store_true",
+                   help="rebuild submaps made with other options instead of refusing")
     p.add_argument("--skip-bad", action="store_true")
     p.set_defaults(func=_cmd_prepare)
     p = sub.add_parser("embed", help="descriptors of submaps (or raw scans with --raw) -> .npz")

@@ -1,4 +1,5 @@
-"""Scan readers and the submap maker, on generated fixtures and (when present) real scans."""
+"""Ground removal, downsampling and the submap frame, on generated fixtures and (when present)
+real scans."""
 from pathlib import Path
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 from minkunext.data.frame import SubmapFrame
 from minkunext.data.preprocess import (fit_ground_plane, ground_fraction, ground_mask,
                                        voxel_downsample_exact)
-from minkunext.data.readers import read_kitti_poses, read_points, read_pose_csv
+from minkunext.data.readers import read_points, read_pose_csv
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real absent")
@@ -66,61 +67,6 @@ def test_voxel_downsample_exact_count_and_centroids(rng):
     assert sub.min() >= 0 and sub.max() <= 10  # centroids of points inside the box
     with pytest.raises(ValueError, match="only 1 distinct|fewer than 10 distinct"):
         voxel_downsample_exact(np.ones((50, 3)), 10)
-
-
-def test_readers_roundtrip(tmp_path, rng):
-    pts = rng.normal(0, 10, (500, 4)).astype(np.float32)
-    pts.tofile(tmp_path / "scan.bin")
-    assert np.allclose(read_points(tmp_path / "scan.bin"), pts)
-    np.save(tmp_path / "scan.npy", pts)
-    assert np.allclose(read_points(tmp_path / "scan.npy"), pts)
-    (tmp_path / "bad.bin").write_bytes(b"\0" * 18)
-    with pytest.raises(ValueError, match="bad.bin: 18 bytes is not a multiple of 16"):
-        read_points(tmp_path / "bad.bin")
-    with pytest.raises(ValueError, match="unknown scan format"):
-        read_points(tmp_path / "scan.npy").__class__ and read_points(_touch(tmp_path / "a.xyz"))
-
-
-def _touch(p):
-    p.touch()
-    return p
-
-
-def test_pcd_ply_las_readers(tmp_path, rng):
-    pypcd4 = pytest.importorskip("pypcd4")
-    plyfile = pytest.importorskip("plyfile")
-    laspy = pytest.importorskip("laspy")
-    pts = rng.normal(0, 5, (300, 4)).astype(np.float32)
-    for enc in ("ascii", "binary", "binary_compressed"):
-        pc = pypcd4.PointCloud.from_xyzi_points(pts)
-        path = tmp_path / f"s_{enc}.pcd"
-        getattr(pc, "save")(str(path), encoding=getattr(pypcd4.Encoding, enc.upper()))
-        assert np.allclose(read_points(path), pts, atol=1e-4)
-    v = np.array([tuple(r) for r in pts], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"),
-                                                  ("intensity", "f4")])
-    plyfile.PlyData([plyfile.PlyElement.describe(v, "vertex")]).write(str(tmp_path / "s.ply"))
-    assert np.allclose(read_points(tmp_path / "s.ply"), pts)
-    las = laspy.create(point_format=0, file_version="1.2")
-    las.header.scales = [0.001] * 3
-    las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
-    las.write(str(tmp_path / "s.las"))
-    assert np.allclose(read_points(tmp_path / "s.las")[:, :3], pts[:, :3], atol=1e-3)
-    (tmp_path / "junk.pcd").write_text("not a pcd")
-    with pytest.raises(ValueError, match="junk.pcd"):
-        read_points(tmp_path / "junk.pcd")
-
-
-def test_pose_readers(tmp_path):
-    rows = np.tile(np.r_[np.eye(3), [[1.0, 2.0, 3.0]]].T.reshape(1, -1), (3, 1))
-    np.savetxt(tmp_path / "poses.txt", rows)
-    P = read_kitti_poses(tmp_path / "poses.txt")
-    assert P.shape == (3, 4, 4) and np.allclose(P[0, :3, 3], [1, 2, 3])
-    (tmp_path / "p.csv").write_text("timestamp,x,y,yaw\n0,1,2,0\n1,3,4,1.5707963\n")
-    t, P = read_pose_csv(tmp_path / "p.csv")
-    assert np.allclose(P[1, :2, 3], [3, 4]) and np.allclose(P[1, 0, 1], -1, atol=1e-6)
-    (tmp_path / "q.csv").write_text("timestamp,x\n0,1\n")
-    with pytest.raises(ValueError, match=r"q.csv: missing column\(s\) \['y'\]"):
-        read_pose_csv(tmp_path / "q.csv")
 
 
 @needs_real

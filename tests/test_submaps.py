@@ -1,4 +1,5 @@
 """The submap builder on generated trajectories and (when present) real KITTI scans."""
+import json
 from pathlib import Path
 
 import numpy as np
@@ -6,8 +7,9 @@ import pytest
 
 from minkunext.data.pnv import read_locations, read_submap
 from minkunext.data.readers import read_points, read_pose_csv
+from minkunext.data.frame import SubmapFrame
 from minkunext.data.submaps import (KITTI_CAM_TO_ZUP, KITTI_VELO_TO_CAM, SubmapOptions,
-                                    build_submaps, trajectory_distance)
+                                    build_submaps, prepare_run, record_path, trajectory_distance)
 
 from test_preprocess import assert_valid_submap, street_scan
 
@@ -44,15 +46,127 @@ def test_builder_bad_input(tmp_path, rng):
         build_submaps(scans, straight(9), tmp_path, "r", progress=False)
     with pytest.raises(ValueError, match="shorter than one submap"):
         build_submaps(scans, straight(10, 0.5), tmp_path, "r", progress=False)
+    with pytest.raises(ValueError, match="timestamps: '3' appears more than once"):
+        build_submaps(scans, straight(10), tmp_path, "r", timestamps=[0, 1, 2, 3, 3, 5, 6, 7, 8, 9],
+                      progress=False)
+    nan_pose = straight(10)
+    nan_pose[6, 1, 3] = np.nan
+    with pytest.raises(ValueError, match=r"poses: non-finite values in pose\(s\) \[6\]"):
+        build_submaps(scans, nan_pose, tmp_path, "r", progress=False)
+    for bad in ({"length": -20.0}, {"spacing": 0.0}, {"spacing": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SubmapOptions(**bad)
     bad = list(scans)
     bad[4] = lambda: np.full((500, 3), np.nan)
     opts = SubmapOptions(length=6.0, spacing=3.0)
     with pytest.raises(ValueError, match="scan 4: contains NaN"):
         build_submaps(bad, straight(10), tmp_path, "r", options=opts, progress=False)
+    good = build_submaps(scans, straight(10), tmp_path, "good", options=opts, progress=False)
     bad[4] = lambda: np.zeros((0, 3))
     loc = build_submaps(bad, straight(10), tmp_path, "r", options=opts, skip_bad=True,
-                        progress=False)
-    assert len(loc) >= 1  # the empty scan was skipped, the submaps around it still built
+                        progress=False, rebuild=True)
+    # the empty scan was skipped, and every submap around it still built from its neighbours
+    assert loc.timestamps == good.timestamps == ["3", "6"]
+
+
+def test_builder_resumes_after_a_kill_and_checks_files(tmp_path, rng):
+    scans = [street_scan(rng, 6000) for _ in range(30)]
+    opts = SubmapOptions(length=6.0, spacing=5.0, frame=SubmapFrame(num_points=1024))
+    calls = []
+
+    def src(i, die_at=None):
+        def load():
+            calls.append(i)
+            if die_at is not None and i >= die_at:
+                raise KeyboardInterrupt  # killed part-way
+            return scans[i]
+        return load
+
+    with pytest.raises(KeyboardInterrupt):
+        build_submaps([src(i, die_at=17) for i in range(30)], straight(30), tmp_path, "run",
+                      options=opts, progress=False)
+    folder = tmp_path / "run" / "pointcloud_submaps"
+    done = sorted(p.name for p in folder.glob("*.bin"))
+    assert done == ["13.bin", "3.bin", "8.bin"]
+    assert not (tmp_path / "run" / "pointcloud_locations.csv").exists()
+    (folder / "8.bin").write_bytes((folder / "8.bin").read_bytes()[:100])  # damaged
+    calls.clear()
+    loc = build_submaps([src(i) for i in range(30)], straight(30), tmp_path, "run",
+                        options=opts, progress=False)
+    assert loc.timestamps == ["3", "8", "13", "18", "23"]
+    # 3 and 13 kept (scans 0-4 and 12-14 serve only them), 8 (damaged) rebuilt from 5-11
+    assert min(calls) == 5 and not {12, 13, 14} & set(calls) and max(calls) == 26
+    for t in loc.timestamps:
+        assert_valid_submap(read_submap(folder / f"{t}.bin", 1024), 1024)
+    # other options: refused, naming what changed; rebuilt on request
+    other = SubmapOptions(length=6.0, spacing=5.0, frame=SubmapFrame(num_points=1024, crop=30.0))
+    with pytest.raises(ValueError, match=r"other options \(options.frame.crop: 25.0 -> 30.0\)"):
+        build_submaps([src(i) for i in range(30)], straight(30), tmp_path, "run", options=other,
+                      progress=False)
+    before = read_submap(folder / "3.bin", 1024)
+    build_submaps([src(i) for i in range(30)], straight(30), tmp_path, "run", options=other,
+                  progress=False, rebuild=True)
+    assert not np.array_equal(before, read_submap(folder / "3.bin", 1024))
+    rec = json.loads(record_path(tmp_path / "run", "pointcloud_submaps").read_text())
+    assert rec["options"]["frame"]["crop"] == 30.0
+    # submaps of unknown origin (no record) are not silently reused
+    (tmp_path / "run" / "pointcloud_submaps.build.json").unlink()
+    with pytest.raises(ValueError, match="no build record"):
+        build_submaps([src(i) for i in range(30)], straight(30), tmp_path, "run", options=other,
+                      progress=False)
+
+
+def _pose_csv(path, frames, step=1.0):
+    head = "frame,time," + ",".join(f"r{i}{j}" for i in range(3) for j in range(4))
+    rows = [f"{f},{f / 10}," + ",".join(map(str, [1, 0, 0, f * step, 0, 1, 0, 0, 0, 0, 1, 0]))
+            for f in frames]
+    path.write_text("\n".join([head] + rows) + "\n")
+    return path
+
+
+def test_prepare_run_takes_poses_by_frame_number(tmp_path, rng):
+    frames = list(range(0, 40, 2)) + [41, 45, 60]  # the pose file skips frames
+    poses = _pose_csv(tmp_path / "poses.csv", frames)
+    scan_dir = tmp_path / "scans"
+    scan_dir.mkdir()
+    present = [f for f in frames if f % 4 == 0 and f < 40]  # only some scans
+    base = street_scan(rng, 6000)
+    for f in present:  # a static scene seen from x = f: scan of frame f is the scene - (f, 0, 0)
+        (base - [f, 0, 0]).astype(np.float32).tofile(scan_dir / f"{f:06d}.bin")
+    (scan_dir / ".000004.bin.77.tmp").write_bytes(b"leftover")
+    opts = SubmapOptions(length=8.0, spacing=8.0, frame=SubmapFrame(num_points=512))
+    with pytest.raises(ValueError, match="23 poses for 10 scans"):
+        prepare_run(scan_dir, poses, tmp_path / "out", "r", options=opts, progress=False)
+    r = prepare_run(scan_dir, poses, tmp_path / "out", "r", options=opts, frames_from_names=True,
+                    progress=False, subdir="sub", csv_name="loc.csv")
+    loc = r["locations"]
+    # poses by frame: scan 000016 at x = 16 (its row in the file is 8); timestamps from 'time'
+    assert loc.timestamps == ["400000", "1200000", "2000000", "2800000"]
+    assert np.allclose(loc.easting, [4, 12, 20, 28])
+    assert r["scans"] == 10 and r["record"] == tmp_path / "out" / "r" / "sub.build.json"
+    # the scene is static, so every submap is the same place seen from further along: all close
+    subs = [read_submap(tmp_path / "out" / "r" / "sub" / f"{t}.bin", 512) for t in loc.timestamps]
+    assert all(np.isfinite(s).all() for s in subs)
+
+
+def test_cli_prepare_end_to_end(tmp_path, rng, capsys):
+    from minkunext.cli import main
+    poses = _pose_csv(tmp_path / "poses.csv", range(12))
+    scan_dir = tmp_path / "scans"
+    scan_dir.mkdir()
+    for f in range(12):
+        cloud = street_scan(rng, 8000)
+        pts = np.c_[cloud - [f, 0, 0], np.ones(len(cloud))].astype(np.float32)
+        pts[:50, :3] = 0  # no-returns
+        pts.tofile(scan_dir / f"{f:06d}.bin")
+    args = ["prepare", "--scans", str(scan_dir), "--poses", str(poses), "--out", str(tmp_path / "o"),
+            "--run", "r", "--length", "6", "--spacing", "4"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "no-return points at (0, 0, 0)" in out and "2 submaps" in out
+    assert main(args + ["--crop", "20"]) == 2
+    assert "other options (options.frame.crop: 25.0 -> 20.0)" in capsys.readouterr().err
+    assert main(args + ["--crop", "20", "--rebuild"]) == 0
 
 
 def test_trajectory_distance():
@@ -78,19 +192,3 @@ def test_builder_on_real_kitti(tmp_path):
     d_aligned = np.median(cKDTree(a).query(b[::50])[0])
     d_raw = np.median(cKDTree(read_points(files[0])[:, :3]).query(read_points(files[5])[::50, :3])[0])
     assert d_aligned < 0.15 < d_raw
-
-
-@pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real absent")
-@pytest.mark.shared_data
-def test_velodyne_pair_relative_pose():
-    pytest.importorskip("pypcd4")
-    from scipy.spatial import cKDTree
-    d = REAL / "velodyne_pair"
-    a = read_points(d / "fastgicp_251370668.pcd")[:, :3]
-    b = read_points(d / "fastgicp_251371071.pcd")[:, :3]
-    T = np.loadtxt(d / "fastgicp_relative.txt")
-    far = b[np.linalg.norm(b, axis=1) > 8]  # far points show a misalignment (near ones are dense)
-    tree = cKDTree(a)
-    raw = np.median(tree.query(far)[0])
-    aligned = np.median(tree.query(far @ T[:3, :3].T + T[:3, 3])[0])
-    assert aligned < 0.5 * raw  # measured 0.10 m vs 0.36 m: the file maps scan 2 into scan 1

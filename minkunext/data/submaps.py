@@ -3,9 +3,10 @@ of travel, turn each into a benchmark-style submap and write the benchmark layou
 ``.bin`` per submap, location CSV), resumably and atomically."""
 from __future__ import annotations
 
-import logging
 import hashlib
 import json
+import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence, Union
@@ -66,8 +67,9 @@ def submap_centres(distance: np.ndarray, length: float, spacing: float) -> np.nd
     return np.arange(length / 2, total - length / 2 + 1e-9, spacing)
 
 
-def _load_scan(src: ScanSource) -> np.ndarray:
-    pts = src() if callable(src) else read_points(src)
+def _load_scan(src: ScanSource, fmt: Optional[str] = None,
+               counts: Optional[dict] = None) -> np.ndarray:
+    pts = src() if callable(src) else read_points(src, fmt=fmt, counts=counts)
     return np.asarray(pts, dtype=np.float64)
 
 
@@ -78,7 +80,8 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
                   subdir: str = "pointcloud_submaps", skip_bad: bool = False,
                   progress: bool = True, reported_positions: Optional[np.ndarray] = None,
                   prevoxel: Optional[float] = 0.05, memo: Optional[dict] = None,
-                  rebuild: bool = False) -> Locations:
+                  rebuild: bool = False, fmt: Optional[str] = None,
+                  counts: Optional[dict] = None) -> Locations:
     """Write submaps of one run to ``out_root/run_dir/subdir`` and its CSV; returns the locations.
 
     ``poses`` [N, 4, 4] map scan i to the world; ``sensor_to_world`` (pose-frame calibration,
@@ -88,6 +91,8 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
     Resumable: the build options are recorded in ``subdir.build.json`` before the first submap;
     a later call with the same options keeps every submap file that verifies (size, finite, in
     [-1, 1]) and builds the rest. With other options it refuses, unless ``rebuild``.
+    Scan files are read with :func:`read_points` (``fmt``: their .bin layout); ``counts``
+    accumulates the points read and the no-return points dropped.
     """
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
@@ -99,6 +104,10 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
         raise ValueError(f"poses: non-finite values in pose(s) {bad[:5].tolist()}")
     if timestamps is not None and len(timestamps) != len(scans):
         raise ValueError(f"timestamps: {len(timestamps)} for {len(scans)} scans")
+    stamps = [str(t) for t in (timestamps if timestamps is not None else range(len(scans)))]
+    dup = _first_duplicate(stamps)
+    if dup is not None:
+        raise ValueError(f"timestamps: {dup!r} appears more than once (submap names must be unique)")
     calib = np.eye(4) if sensor_to_world is None else np.asarray(sensor_to_world, float)
     fix = np.eye(4) if world_fix is None else np.asarray(world_fix, float)
     world = fix[None] @ poses @ calib[None]
@@ -108,10 +117,6 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
     report = pos if reported_positions is None else np.asarray(reported_positions, float)
     dist = trajectory_distance(pos)
     centres = submap_centres(dist, options.length, options.spacing)
-    stamps = [str(t) for t in (timestamps if timestamps is not None else range(len(scans)))]
-    dup = _first_duplicate(stamps)
-    if dup is not None:
-        raise ValueError(f"timestamps: {dup!r} appears more than once (submap names must be unique)")
     out_dir = Path(out_root) / run_dir
     csv_path = out_dir / csv_name
     record = build_record(options, world, stamps, prevoxel)
@@ -145,7 +150,7 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
         else:
             try:
                 sub = frame.apply(_accumulate(scans, members, cache, world, pos[mid], options,
-                                              skip_bad, prevoxel))
+                                              skip_bad, prevoxel, (fmt, counts)))
             except ValueError as e:
                 if not skip_bad:
                     raise ValueError(f"submap at {c:.1f} m (scan {stamp}): {e}") from None
@@ -239,12 +244,13 @@ def _verified(path: Path, num_points: int) -> bool:
 
 
 def _accumulate(scans, members, cache: dict, world: np.ndarray, centre: np.ndarray,
-                options: SubmapOptions, skip_bad: bool, prevoxel: Optional[float]) -> np.ndarray:
+                options: SubmapOptions, skip_bad: bool, prevoxel: Optional[float],
+                reading: tuple = (None, None)) -> np.ndarray:
     """Points of the scans ``members`` in the world frame around ``centre`` (cropped, thinned)."""
     clouds = []
     for i in members:
         if i not in cache:
-            cache[i] = _checked_scan(scans[i], i, options, skip_bad)
+            cache[i] = _checked_scan(scans[i], i, options, skip_bad, reading)
         pts = cache[i]
         if pts is None:
             continue
@@ -262,10 +268,11 @@ def _accumulate(scans, members, cache: dict, world: np.ndarray, centre: np.ndarr
     return cloud
 
 
-def _checked_scan(src: ScanSource, i: int, options: SubmapOptions, skip_bad: bool):
+def _checked_scan(src: ScanSource, i: int, options: SubmapOptions, skip_bad: bool,
+                  reading: tuple = (None, None)):
     name = src if not callable(src) else f"scan {i}"
     try:
-        pts = _load_scan(src)
+        pts = _load_scan(src, *reading)
         if pts.ndim != 2 or pts.shape[1] < 3:
             raise ValueError(f"{name}: expected points [N, 3+], got {pts.shape}")
         if len(pts) < options.min_scan_points:
@@ -278,3 +285,48 @@ def _checked_scan(src: ScanSource, i: int, options: SubmapOptions, skip_bad: boo
             raise
         log.warning("skipping %s", e)
         return None
+
+
+def frame_of_name(path: PathLike) -> int:
+    """The frame number a scan file is named by (``000123.bin`` -> 123)."""
+    stem = Path(path).name.split(".")[0]
+    if not stem.isdigit():
+        raise ValueError(f"{path}: name is not a frame number (needed by frames_from_names)")
+    return int(stem)
+
+
+def prepare_run(scans: Union[PathLike, Sequence[PathLike]], poses: PathLike, out_root: PathLike,
+                run: str, options: SubmapOptions = SubmapOptions(), kitti: bool = False,
+                frames_from_names: bool = False, fmt: Optional[str] = None,
+                csv_name: str = "pointcloud_locations_20m.csv", subdir: str = "pointcloud_20m",
+                skip_bad: bool = False, rebuild: bool = False, progress: bool = True) -> dict:
+    """``minkunext prepare``: scans (a folder or files) and their poses (a KITTI pose file or a
+    pose CSV) -> the run's submaps and location CSV. Scan i takes pose i, or with
+    ``frames_from_names`` the pose of the frame its file is named by (by the CSV's ``frame``
+    column where it has one). ``kitti``: KITTI camera-frame poses of Velodyne scans.
+    Returns {'locations', 'scans', 'points', 'no_return', 'record'}."""
+    from .readers import list_scans, read_poses
+    files = (list_scans(scans) if isinstance(scans, (str, os.PathLike)) else
+             [Path(f) for f in scans])
+    if not files:
+        raise ValueError("scans: no scan files given")
+    table = read_poses(poses)
+    if frames_from_names:
+        table = table.select([frame_of_name(f) for f in files], [str(f) for f in files])
+    elif len(table) != len(files):
+        raise ValueError(f"{poses}: {len(table)} poses for {len(files)} scans in {scans} (if the "
+                         "scans are named by frame number, use frames_from_names / "
+                         "--frames-from-names)")
+    stamps = [str(int(round(t * 1e6))) for t in table.times]
+    calib = (KITTI_VELO_TO_CAM, KITTI_CAM_TO_ZUP) if kitti else (None, None)
+    counts: dict = {}
+    loc = build_submaps(files, table.poses, out_root, run, timestamps=stamps, options=options,
+                        sensor_to_world=calib[0], world_fix=calib[1], csv_name=csv_name,
+                        subdir=subdir, skip_bad=skip_bad, progress=progress, rebuild=rebuild,
+                        fmt=fmt, counts=counts)
+    if counts.get("no_return"):
+        log.info("dropped %d no-return points at (0, 0, 0) of %d read", counts["no_return"],
+                 counts["points"])
+    return {"locations": loc, "scans": len(files), "points": counts.get("points", 0),
+            "no_return": counts.get("no_return", 0),
+            "record": record_path(Path(out_root) / run, subdir)}
