@@ -231,6 +231,17 @@ def test_recording_to_submaps(tmp_path, with_poses):
     np.testing.assert_allclose(np.diff(loc.easting), 3.0, atol=0.6)
     sub = read_submap(tmp_path / "out" / "run0" / "pointcloud_submaps" / f"{loc.timestamps[0]}.bin")
     assert sub.shape == (4096, 3)
+    # refinement anchors: the scan each submap is named after, thinned, with its world pose
+    from minkunext.data.anchors import read_anchors
+    anchors = read_anchors(tmp_path / "out" / "run0")
+    assert sorted(anchors) == sorted(loc.timestamps)
+    stamps = [f"{int(round(t * 1e6))}" for t in times]
+    for s, (scan, pose) in anchors.items():
+        i = stamps.index(s)
+        pts = np.load(scan)
+        assert scan.parent.name == "anchor_scans" and 0.5 * len(scans[i]) < len(pts) <= len(scans[i])
+        want = gt[i] if with_poses else np.linalg.inv(gt[0]) @ gt[i]
+        np.testing.assert_allclose(pose[:3, 3], want[:3, 3], atol=1e-6 if with_poses else 0.2)
 
 
 def test_missing_rosbags_names_the_extra(monkeypatch, tmp_path):

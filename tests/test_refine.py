@@ -158,3 +158,29 @@ def test_real_kitti00_pair_turned_150_degrees_matches_ground_truth():
     truth = np.linalg.inv(poses[0]) @ poses[15] @ np.linalg.inv(turn)  # 11.7 m apart
     dt, dr = pose_errors(r.transform, truth)
     assert r.ok and dt <= 0.2 and dr <= 1.0, (dt, dr)  # measured 0.06 m, 0.09 deg
+
+
+def test_refine_against_map_submaps_uses_their_runs_anchors(tmp_path, pair):
+    pytest.importorskip("small_gicp")
+    from minkunext.data.anchors import write_anchors
+    from minkunext.mapping.refine import pose_errors, refine_against_submaps
+    q, m, truth = pair
+    run = tmp_path / "map" / "submaps" / "run"
+    elsewhere = scan_from(metric_scene(seed=11, density=2.0), yaw_pose(0, 0, 0, 1.7), 35.0)
+    (run / "anchor_scans").mkdir(parents=True)
+    np.save(run / "anchor_scans" / "100.npy", elsewhere.astype(np.float32))
+    np.save(tmp_path / "m.npy", m)  # an anchor outside the run folder: stored absolute
+    poses = np.stack([yaw_pose(50.0, 0, 0), yaw_pose(-20.0, 4.0, 1.0, 0.5)])
+    write_anchors(run, ["100", "200"], [run / "anchor_scans" / "100.npy", tmp_path / "m.npy"], poses)
+    doc = (run / "anchors.json").read_text()
+    assert '"anchor_scans/100.npy"' in doc and str(tmp_path / "m.npy") in doc
+    subs = [run / "pointcloud_20m" / "100.bin", tmp_path / "other" / "sub" / "5.bin",
+            run / "pointcloud_20m" / "200.bin"]  # the second run has no anchors: skipped
+    r = refine_against_submaps(q, subs)
+    assert r.ok and r.candidate == 2 and [c for c, _ in r.tried] == [0, 2]
+    dt, dr = pose_errors(r.pose, poses[1] @ truth)
+    assert dt < 0.05 and dr < 0.5, (dt, dr)
+    with pytest.raises(ValueError, match="no refinement anchors"):
+        refine_against_submaps(q, [subs[1]])
+    with pytest.raises(ValueError, match="no anchor for submap '300'"):
+        refine_against_submaps(q, [run / "pointcloud_20m" / "300.bin"])

@@ -268,11 +268,14 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
                          options: SubmapOptions = SubmapOptions(),
                          sensor_to_body: Optional[np.ndarray] = None,
                          max_range: float = 100.0, max_gap: float = 0.5,
-                         spill_dir: Optional[PathLike] = None, progress: bool = True) -> Locations:
+                         spill_dir: Optional[PathLike] = None, progress: bool = True,
+                         anchors: bool = True, anchor_voxel: float = 0.1) -> Locations:
     """Benchmark-style submaps of a recording (see :func:`build_submaps`). Poses come from
     ``pose_topic`` (``sensor_to_body`` maps the LiDAR into the pose's frame) or, without one,
     from KISS-ICP odometry. Scans are spilled to ``.npy`` files one at a time (a temporary folder
-    unless ``spill_dir``), so the recording never has to fit in memory."""
+    unless ``spill_dir``), so the recording never has to fit in memory. With ``anchors`` the scan
+    each submap is named after is kept (thinned to ``anchor_voxel``) with its world pose, for
+    6-DoF refinement (:mod:`minkunext.data.anchors`)."""
     tmp = None
     if spill_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="minkunext-bag-")
@@ -298,9 +301,32 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
             times = list(np.asarray(times)[ok])
             poses = poses[ok]
         stamps = [f"{int(round(t * 1e6)):d}" for t in times]  # microseconds, as the benchmark
-        return build_submaps(files, np.asarray(poses), out_root, run_dir, timestamps=stamps,
-                             options=options, progress=progress,
-                             sensor_to_world=sensor_to_body if odo is None else None)
+        calib = sensor_to_body if odo is None else None
+        loc = build_submaps(files, np.asarray(poses), out_root, run_dir, timestamps=stamps,
+                            options=options, progress=progress, sensor_to_world=calib)
+        if anchors:
+            _keep_anchors(Path(out_root) / run_dir, loc, stamps, files,
+                          np.asarray(poses) @ (np.eye(4) if calib is None else calib),
+                          anchor_voxel)
+        return loc
     finally:
         if tmp is not None:
             tmp.cleanup()
+
+
+def _keep_anchors(run: Path, loc: Locations, stamps: Sequence[str], files: Sequence[Path],
+                  world: np.ndarray, voxel: float) -> None:
+    from ..atomic import atomic_write_bytes
+    from .anchors import ANCHOR_SCANS, thin, write_anchors
+    where = {s: i for i, s in enumerate(stamps)}
+    keep = [where[s] for s in loc.timestamps if s in where]
+    out = []
+    for i in keep:
+        target = run / ANCHOR_SCANS / f"{stamps[i]}.npy"
+        if not target.is_file():
+            import io
+            buf = io.BytesIO()
+            np.save(buf, thin(np.load(files[i]), voxel).astype(np.float32))
+            atomic_write_bytes(target, buf.getvalue())
+        out.append(target)
+    write_anchors(run, [stamps[i] for i in keep], out, world[keep])

@@ -204,17 +204,26 @@ def register(query, target, init: Optional[np.ndarray] = None,
     return best
 
 
-def refine_pose(query, candidates: Sequence[Tuple[np.ndarray, np.ndarray]],
-                options: RefineOptions = RefineOptions()) -> Refinement:
+def refine_pose(query, candidates: Sequence, options: RefineOptions = RefineOptions()
+                ) -> Refinement:
     """Metric pose of ``query`` from its ranked candidate matches, each (metric points in the
-    submap's frame, submap pose [4, 4] to the world): the first candidate whose registration
-    reaches ``min_fitness`` gives the pose; when none does, the best one is returned with
-    ``ok=False``."""
+    submap's frame, submap pose [4, 4] to the world) or a callable returning that (loaded only
+    when reached): the first candidate whose registration reaches ``min_fitness`` gives the
+    pose; when none does, the best one is returned with ``ok=False``. A candidate that cannot be
+    loaded (FileNotFoundError / ValueError) is skipped with a warning."""
     if not len(candidates):
         raise ValueError("candidates: no candidate match to register against")
     t0 = time.perf_counter()
-    tried, best = [], None
-    for k, (points, pose) in enumerate(candidates):
+    tried, best, unloaded = [], None, []
+    for k, item in enumerate(candidates):
+        if callable(item):
+            try:
+                item = item()
+            except (FileNotFoundError, ValueError) as e:
+                log.warning("candidate %d: %s", k, e)
+                unloaded.append(f"candidate {k}: {e}")
+                continue
+        points, pose = item
         pose = np.asarray(pose, dtype=np.float64)
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             raise ValueError(f"candidate {k}: expected a finite 4x4 pose, got shape {pose.shape}")
@@ -235,9 +244,20 @@ def refine_pose(query, candidates: Sequence[Tuple[np.ndarray, np.ndarray]],
         log.info("candidate %d: registration failed (fitness %.3f < %.3f), trying the next",
                  k, r.fitness, options.min_fitness)
     if best is None:
-        raise ValueError("candidates: none has a usable point cloud")
+        raise ValueError("candidates: none has a usable point cloud"
+                         + (f" ({unloaded[0]})" if unloaded else ""))
     best.tried, best.seconds = tried, time.perf_counter() - t0
     return best
+
+
+def refine_against_submaps(query, submaps: Sequence, options: RefineOptions = RefineOptions()
+                           ) -> Refinement:
+    """:func:`refine_pose` of a metric query scan against ranked matched map submap files
+    (``<run>/<subdir>/<stamp>.bin``), registered on their runs' anchors
+    (:mod:`minkunext.data.anchors`); ``candidate`` indexes ``submaps``."""
+    from ..data.anchors import anchor_of_submap
+    cache: dict = {}
+    return refine_pose(query, [lambda f=f: anchor_of_submap(f, cache) for f in submaps], options)
 
 
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> Tuple[float, float]:
