@@ -184,11 +184,13 @@ def test_scan_context_map_finds_rotated_query(runs, tmp_path):
 def test_cli_index_localize_json_and_refusals(runs, tmp_path, capsys):
     root, dirs = runs
     out = tmp_path / "cli_map"
-    assert main(["index", str(dirs[0]), "--model", "scan_context", "--out", str(out), "--num-points", "512"]) == 0
+    sc = ["--model", "scan_context", "--out", str(out), "--num-points", "512"]
+    assert main(["index", str(dirs[0])] + sc) == 0
     before = (out / "map.json").read_bytes()
-    assert main(["index", str(dirs[1]), "--model", "scan_context", "--out", str(out), "--num-points", "512"]) == 2
+    assert main(["index", str(dirs[1])] + sc) == 2
     assert "already holds a map" in capsys.readouterr().err
-    assert main(["index", str(dirs[1]), "--model", "minkloc3d", "--out", str(out), "--add", "--num-points", "512"]) == 2
+    assert main(["index", str(dirs[1]), "--model", "minkloc3d", "--out", str(out), "--add",
+                 "--num-points", "512"]) == 2
     assert "differ from the map's model 'scan_context'" in capsys.readouterr().err
     assert (out / "map.json").read_bytes() == before
     assert main(["index", str(dirs[1]), "--out", str(out), "--add",
@@ -252,3 +254,22 @@ def test_bad_input_names_the_file(runs, tmp_path, capsys):
         PlaceMap.load(folder)
     assert main(["localize", str(junk), "--map", str(tmp_path / "nomap")]) == 2
     assert "nomap" in capsys.readouterr().err
+
+
+def test_cli_localize_uses_the_maps_checkpoint_and_refuses_changed_weights(runs, tmp_path,
+                                                                           capsys):
+    root, dirs = runs
+    ckpt = tmp_path / "net.pth"
+    save_checkpoint(small_model(), ckpt)
+    out = tmp_path / "net_map"
+    assert main(["index", str(dirs[0]), "--checkpoint", str(ckpt), "--out", str(out),
+                 "--num-points", "512"]) == 0
+    assert PlaceMap.load(out).meta["model"]["checkpoint_sha256"] == sha256_file(ckpt)
+    q = dirs[0] / "pointcloud_20m" / "1003.bin"
+    js = tmp_path / "q.json"
+    assert main(["localize", str(q), "--map", str(out), "--json", str(js)]) == 0
+    top = json.loads(js.read_text())["queries"][0]["matches"][0]
+    assert top["index"] == 3 and top["distance"] == pytest.approx(0.0, abs=1e-5)
+    save_checkpoint(small_model(seed=3), ckpt)  # the file now holds other weights
+    assert main(["localize", str(q), "--map", str(out)]) == 2
+    assert "weights differ from the map's model" in capsys.readouterr().err

@@ -30,7 +30,7 @@ class Match:
     northing: float
     easting: float
     source: str
-    yaw_deg: Optional[float] = None  # Scan Context: relative yaw from the best column shift
+    yaw_deg: Optional[float] = None  # Scan Context's best shift: query ~ Rz(yaw_deg) @ submap
 
 
 @dataclass

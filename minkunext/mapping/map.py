@@ -113,7 +113,8 @@ class PlaceMap:
             raise ValueError(f"descriptors: expected [N, {self.meta.get('descriptor_dim')}], "
                              f"got {d.shape}")
         if p.shape != (len(d), 2):
-            raise ValueError(f"positions: expected [{len(d)}, 2] (northing, easting), got {p.shape}")
+            raise ValueError(f"positions: expected [{len(d)}, 2] (northing, easting), "
+                             f"got {p.shape}")
         if len(self.sources) != len(d):
             raise ValueError(f"sources: {len(self.sources)} for {len(d)} descriptors")
         if not np.isfinite(d).all():

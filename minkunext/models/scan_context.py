@@ -74,7 +74,8 @@ def _unit_columns(m: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     return np.where(norm > 0, m / np.where(norm > 0, norm, 1.0), 0.0), occupied
 
 
-def column_shift_distance(query: np.ndarray, candidates: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def column_shift_distance(query: np.ndarray,
+                          candidates: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Distances [C] of one query matrix [R, S] to candidate matrices [C, R, S] and the best
     shift [C]: the query's column ``(j + shift) % S`` is compared with the candidate's column j."""
     q, q_occ = _unit_columns(np.asarray(query, dtype=np.float64))
