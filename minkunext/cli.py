@@ -436,6 +436,10 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # choice lists from the registries (benchmark areas, training protocols and presets, towns)
+    from .data.pnv import AREAS, PROTOCOLS
+    from .data.synth.generate import PRESETS as SYNTH_PRESETS
+    from .training.config import PRESETS as TRAIN_PRESETS
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("models", help="list the registered models with their sizes")
@@ -444,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default="minkunext")
     p.add_argument("--clouds", type=int, default=4)
     p.set_defaults(func=_cmd_embed_smoke)
-    areas = ["oxford", "university", "residential", "business"]
+    areas = list(AREAS)
     p = sub.add_parser("evaluate", help="recall table of a model on a PointNetVLAD-layout folder")
     p.add_argument("--root", required=True, help="benchmark root (holds oxford/, inhouse_datasets/)")
     p.add_argument("--areas", nargs="+", default=areas,
@@ -467,17 +471,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_eval_sets)
     p = sub.add_parser("tuples", help="training tuples of a protocol (npz; optional pickle)")
     p.add_argument("--root", required=True)
-    p.add_argument("--protocol", default="baseline", choices=["baseline", "refined"])
+    p.add_argument("--protocol", default="baseline", choices=list(PROTOCOLS))
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument("--pickle", help="also export PointNetVLAD's dict-of-dicts pickle here")
     p.set_defaults(func=_cmd_tuples)
     p = sub.add_parser("train", help="train a model (Truncated Smooth-AP, multistaged backprop)")
     p.add_argument("--config", default="baseline",
-                   help="preset (baseline, refined, demo, tiny) or a YAML file")
+                   help=f"preset ({', '.join(TRAIN_PRESETS)}) or a YAML file")
     p.add_argument("--root", required=True, help="benchmark root holding the training submaps")
     p.add_argument("--areas", nargs="+",
                    help="train on these areas' training parts (names or area.json files)")
-    p.add_argument("--protocol", default="baseline", choices=["baseline", "refined"],
+    p.add_argument("--protocol", default="baseline", choices=list(PROTOCOLS),
                    help="without --areas: the paper's training set of this protocol")
     p.add_argument("--tuples", help="a training-tuple .npz or a released training pickle")
     p.add_argument("--val-areas", nargs="+", help="validate on these areas (default: the "
@@ -490,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
     p = sub.add_parser("synth", help="generate a synthetic multi-run town benchmark")
     p.add_argument("--out", required=True)
-    p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"])
+    p.add_argument("--preset", default="demo", choices=list(SYNTH_PRESETS))
     p.add_argument("--sensor", choices=["spinning", "pushbroom"])
     p.add_argument("--runs", type=int)
     p.add_argument("--seed", type=int, default=0)
@@ -538,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_embed)
     p = sub.add_parser("demo", help="the main job: synthetic town -> train -> recall table")
     p.add_argument("--out", default="minkunext-demo")
-    p.add_argument("--preset", default="demo", choices=["tiny", "demo", "full"],
+    p.add_argument("--preset", default="demo", choices=list(SYNTH_PRESETS),
                    help="synthetic town preset")
     p.add_argument("--seed", type=int, default=0, help="another seed gives another town")
     p.add_argument("--config", default="demo", help="training preset or YAML file")
@@ -569,7 +573,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model (e.g. scan_context)")
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps / scans")
     p.set_defaults(func=_cmd_index)
     p = sub.add_parser("localize", help="top-k map matches of query scans (table, --json)")
@@ -585,7 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=".bin layout of raw scans where it cannot be told from the file")
     p.add_argument("--checkpoint", help="default: the map's checkpoint")
     p.add_argument("--model", default=None, help="default: the map's model")
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable query files")
     p.set_defaults(func=_cmd_localize)
     return ap
