@@ -10,7 +10,7 @@ from minkunext.data.pnv import (AREAS, Area, TrainingSet, build_evaluation_sets,
                                 import_training_pickle, load_evaluation_sets, read_locations,
                                 read_submap, save_evaluation_sets, write_locations, write_submap)
 from minkunext.data.pnv.layout import Locations
-from minkunext.data.safe_pickle import TrainingTuple, safe_load
+from minkunext.data.safe_pickle import safe_load
 from minkunext.evaluation import brute_force_search, evaluate_descriptors
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "pnv_eval_metadata"
@@ -130,8 +130,10 @@ def test_recall_bad_input(rng):
 
 
 def _toy_area(root, runs=3, per_run=30, seed=0):
-    """A small Oxford-like area (test and training folders) under ``root``."""
+    """A small Oxford-like area (test and training folders) under ``root``; the submap of track
+    place i has the same content in every run (so identical descriptors mean the same place)."""
     rng = np.random.default_rng(seed)
+    content = [np.random.default_rng([seed, i]).uniform(-1, 1, (4096, 3)) for i in range(per_run)]
     area = Area(name="toy", folder="toy", test_runs=None, test_dir="test", test_csv="test.csv",
                 train_dir="train", train_csv="train.csv", test_centres=((100.0, 100.0),),
                 test_half_size=60.0, drop_last_train_run=True)
@@ -141,9 +143,8 @@ def _toy_area(root, runs=3, per_run=30, seed=0):
             p = track + rng.normal(0, 2, track.shape)
             stamps = [str(1000 * r + i) for i in range(per_run)]
             write_locations(root / "toy" / f"run{r}" / csvname, Locations(stamps, p[:, 0], p[:, 1]))
-            for s in stamps:
-                write_submap(root / "toy" / f"run{r}" / sub / f"{s}.bin",
-                             rng.uniform(-1, 1, (4096, 3)))
+            for i, s in enumerate(stamps):
+                write_submap(root / "toy" / f"run{r}" / sub / f"{s}.bin", content[i])
     return area
 
 
@@ -205,7 +206,22 @@ def test_restricted_unpickler_refuses_code(tmp_path):
         safe_load(tmp_path / "evil.pickle")
     with pytest.raises(ValueError, match="evil.pickle"):
         load_evaluation_sets(tmp_path / "evil.pickle", tmp_path / "evil.pickle")
-    assert TrainingTuple  # the only class a training pickle may name
+    # a training pickle may name TrainingTuple (from any module) and nothing else
+    import sys
+    import types
+    mod = types.ModuleType("some_fake_mod")
+
+    class Other:
+        pass
+    Other.__module__, Other.__qualname__ = mod.__name__, "Other"
+    mod.Other = Other
+    sys.modules[mod.__name__] = mod
+    try:
+        (tmp_path / "other.pickle").write_bytes(pickle.dumps({0: Other()}))
+    finally:
+        del sys.modules[mod.__name__]
+    with pytest.raises(ValueError, match="other.pickle.*some_fake_mod.Other"):
+        import_training_pickle(tmp_path / "other.pickle")
 
 
 def test_layout_bad_input(tmp_path):
@@ -241,11 +257,13 @@ def test_evaluate_model_end_to_end(tmp_path):
         evaluate_area(model, tmp_path, area, progress=False)
     res = evaluate_area(model, tmp_path, area, skip_bad=True, progress=False)
     assert len(res["skipped"]) == 1 and "1003.bin" in res["skipped"][0]
-    assert res["num_submaps"] == 35 and 0 <= res["ar@1"] <= 100
+    # the same place has the same content in every run: identical descriptors, found first
+    assert res["num_submaps"] == 35 and res["ar@1"] == 100.0 and res["ar@1%"] == 100.0
     results = {"oxford": res, "mean": {"ar@1": res["ar@1"], "ar@1%": res["ar@1%"],
                                        "recall_at_n": res["recall_at_n"]}}
     md = results_markdown(results)
-    assert "MinkUNeXt baseline (paper)" in md and "97.5 / 99.3" in md
+    ours = [line for line in md.splitlines() if "100.0 / 100.0" in line]
+    assert len(ours) >= 1 and "paper" not in ours[0]  # our row carries our numbers
     files = write_results(results, tmp_path / "out")
     assert files["plot"].read_bytes()[:4] == b"\x89PNG"
 
@@ -289,3 +307,34 @@ def test_minkloc_export_is_readable_as_their_class(tmp_path):
     assert recs[0].positives.tolist() == [1] and recs[0].timestamp == 1
     back = import_training_pickle(tmp_path / "ml.pickle")
     assert back.paths == ts.paths and np.array_equal(back.nn_indices, ts.nn_indices)
+
+
+def _training_csvs(root, area_name, runs_xy):
+    """Training location CSVs of a benchmark area (runs -> positions), far from its test areas."""
+    from minkunext.data.pnv import AREAS
+    area = AREAS[area_name]
+    for r, xy in enumerate(runs_xy):
+        run = f"2015-01-0{r + 1}-00-00-00" if area_name == "oxford" else f"{area_name}_run{r + 1}"
+        xy = np.asarray(xy, float)
+        write_locations(root / area.folder / run / area.train_csv,
+                        Locations([f"{r}{i:03d}" for i in range(len(xy))], xy[:, 0], xy[:, 1]))
+
+
+def test_refined_protocol_uses_12_5_m_for_every_area_oxford_included(tmp_path):
+    ox, un, re = (5736500.0, 621500.0), (363000.0, 142000.0), (360000.0, 144000.0)
+
+    def pair(base, d):  # two runs: a place, and the same place d metres east (plus a far one)
+        return [[base, (base[0], base[1] + 500)], [(base[0], base[1] + d), (base[0], base[1] + 900)]]
+    _training_csvs(tmp_path, "oxford", pair(ox, 11.0) + [[ox]])  # the last run is dropped
+    _training_csvs(tmp_path, "university", pair(un, 12.0))
+    _training_csvs(tmp_path, "residential", pair(re, 13.0))
+    refined = build_training_tuples(tmp_path, "refined")
+    assert len(refined) == 12  # 4 per area: Oxford without its last run
+    # 11 m (Oxford) and 12 m (University) are positives; 13 m is not
+    assert [refined.positives(i).tolist() for i in range(12)] == [
+        [2], [], [0], [], [6], [], [4], [], [], [], [], []]
+    assert refined.paths[0].startswith("oxford/") and refined.paths[4].startswith("inhouse_datasets/university_run1/")
+    baseline = build_training_tuples(tmp_path, "baseline")
+    assert len(baseline) == 4 and baseline.positives(0).tolist() == []  # 11 m > 10 m
+    # non-negatives within 50 m in both
+    assert refined.non_negatives(8).tolist() == [8, 10] and baseline.non_negatives(0).tolist() == [0, 2]

@@ -17,6 +17,8 @@ from .areas import Area, get_area
 from .layout import PathLike, in_test_region, list_runs, read_locations, submap_path
 
 PROTOCOLS = {"baseline": ("oxford",), "refined": ("oxford", "university", "residential")}
+# positives radius of every element of a protocol's training set (None: each area's own, 10 m)
+PROTOCOL_POSITIVE_RADIUS = {"baseline": None, "refined": 12.5}
 
 
 def _csr(lists: Sequence[np.ndarray]):
@@ -110,17 +112,16 @@ def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius
     return TrainingSet.from_lists(paths, stamps, xy, positives, non_negatives)
 
 
-def build_training_tuples(root: PathLike, protocol: str = "baseline",
-                          oxford_positive_radius: float = 10.0) -> TrainingSet:
-    """Tuples of a protocol: ``baseline`` (Oxford) or ``refined`` (+ University, Residential
-    training parts at 12.5 m); indices are global, positives never cross areas."""
+def build_training_tuples(root: PathLike, protocol: str = "baseline") -> TrainingSet:
+    """Tuples of a protocol: ``baseline`` (Oxford, positives within 10 m) or ``refined`` (Oxford
+    + University, Residential training parts as one combined set with positives within 12.5 m
+    for every element, Oxford's included, as the released ``generate_training_tuples_refine``);
+    indices are global, positives never cross areas."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol: unknown {protocol!r}, expected one of {sorted(PROTOCOLS)}")
-    parts = []
-    for name in PROTOCOLS[protocol]:
-        radius = oxford_positive_radius if name == "oxford" else None
-        parts.append(area_training_tuples(root, name, radius))
-    return concat_training_sets(parts)
+    radius = PROTOCOL_POSITIVE_RADIUS[protocol]
+    return concat_training_sets([area_training_tuples(root, name, radius)
+                                 for name in PROTOCOLS[protocol]])
 
 
 def concat_training_sets(parts: Sequence[TrainingSet]) -> TrainingSet:
