@@ -184,3 +184,17 @@ def test_refine_against_map_submaps_uses_their_runs_anchors(tmp_path, pair):
         refine_against_submaps(q, [subs[1]])
     with pytest.raises(ValueError, match="no anchor for submap '300'"):
         refine_against_submaps(q, [run / "pointcloud_20m" / "300.bin"])
+
+
+@needs_real
+@pytest.mark.shared_data
+def test_real_wrong_place_is_rejected_and_the_next_candidate_used():
+    pytest.importorskip("small_gicp")
+    from minkunext.data.readers import read_points
+    from minkunext.mapping.refine import refine_pose
+    k = REAL / "kitti00"
+    query = read_points(k / "000015.bin")
+    wrong = read_points(REAL / "kitti_revisit" / "000720.bin")  # another street of KITTI 00
+    r = refine_pose(query, [(wrong, np.eye(4)), (read_points(k / "000000.bin"), np.eye(4))])
+    # measured fitness: 0.24 against the wrong street, 0.63 against frame 0 (11.7 m away)
+    assert r.tried[0][1] < 0.4 <= r.tried[1][1] and r.ok and r.candidate == 1

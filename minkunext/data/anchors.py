@@ -56,6 +56,17 @@ def write_anchors(run_dir: PathLike, stamps: Sequence[str], scans: Sequence[Path
     return path
 
 
+def write_run_anchors(run_dir: PathLike, csv_name: str, stamps: Sequence[str],
+                      scans: Sequence[PathLike], poses: np.ndarray) -> Path:
+    """:func:`write_anchors` for the submaps listed in the run's location CSV ``csv_name``, of
+    scans ``scans`` named ``stamps`` with world poses ``poses`` [N, 4, 4]."""
+    from .pnv.layout import read_locations
+    where = {str(s): i for i, s in enumerate(stamps)}
+    keep = [where[t] for t in read_locations(Path(run_dir) / csv_name).timestamps if t in where]
+    return write_anchors(run_dir, [str(stamps[i]) for i in keep], [scans[i] for i in keep],
+                         np.asarray(poses, dtype=np.float64)[keep])
+
+
 def _read(path: Path) -> dict:
     try:
         doc = json.loads(path.read_text())

@@ -269,13 +269,15 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
                          sensor_to_body: Optional[np.ndarray] = None,
                          max_range: float = 100.0, max_gap: float = 0.5,
                          spill_dir: Optional[PathLike] = None, progress: bool = True,
-                         anchors: bool = True, anchor_voxel: float = 0.1) -> Locations:
+                         anchors: bool = True, anchor_voxel: float = 0.1,
+                         **build_options) -> Locations:
     """Benchmark-style submaps of a recording (see :func:`build_submaps`). Poses come from
     ``pose_topic`` (``sensor_to_body`` maps the LiDAR into the pose's frame) or, without one,
     from KISS-ICP odometry. Scans are spilled to ``.npy`` files one at a time (a temporary folder
     unless ``spill_dir``), so the recording never has to fit in memory. With ``anchors`` the scan
     each submap is named after is kept (thinned to ``anchor_voxel``) with its world pose, for
-    6-DoF refinement (:mod:`minkunext.data.anchors`)."""
+    6-DoF refinement (:mod:`minkunext.data.anchors`). ``build_options`` go to
+    :func:`build_submaps` (``csv_name``, ``subdir``, ``skip_bad``, ``rebuild``)."""
     tmp = None
     if spill_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="minkunext-bag-")
@@ -303,7 +305,8 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
         stamps = [f"{int(round(t * 1e6)):d}" for t in times]  # microseconds, as the benchmark
         calib = sensor_to_body if odo is None else None
         loc = build_submaps(files, np.asarray(poses), out_root, run_dir, timestamps=stamps,
-                            options=options, progress=progress, sensor_to_world=calib)
+                            options=options, progress=progress, sensor_to_world=calib,
+                            **build_options)
         if anchors:
             _keep_anchors(Path(out_root) / run_dir, loc, stamps, files,
                           np.asarray(poses) @ (np.eye(4) if calib is None else calib),

@@ -260,6 +260,34 @@ def refine_against_submaps(query, submaps: Sequence, options: RefineOptions = Re
     return refine_pose(query, [lambda f=f: anchor_of_submap(f, cache) for f in submaps], options)
 
 
+def refine_results(place_map, results: Sequence, options: RefineOptions = RefineOptions(),
+                   fmt: Optional[str] = None) -> List[Refinement]:
+    """Refine each :class:`~minkunext.mapping.localize.Localization` of raw metric query files
+    against its matches' anchors; adds the time to its ``timings['refine']``."""
+    from ..data.readers import read_points
+    out = []
+    for res in results:
+        pts = read_points(res.query, fmt)
+        try:
+            r = refine_against_submaps(pts, [place_map.source_path(m.index) for m in res.matches],
+                                       options)
+        except ValueError as e:
+            raise ValueError(f"{res.query}: refinement: {e}") from None
+        res.timings["refine"] = r.seconds
+        out.append(r)
+    return out
+
+
+def refinement_line(r: Refinement) -> str:
+    """One line: the refined world pose (x, y, z, yaw), fitness, RMSE and the match used."""
+    x, y, z = r.pose[:3, 3]
+    yaw = np.degrees(np.arctan2(r.pose[1, 0], r.pose[0, 0]))
+    state = "ok" if r.ok else "FAILED (best shown)"
+    return (f"refined {state}: x {x:.2f} y {y:.2f} z {z:.2f} m, yaw {yaw:.1f} deg; fitness "
+            f"{r.fitness:.3f}, inlier RMSE {r.rmse:.3f} m; match rank {r.candidate + 1} "
+            f"({len(r.tried)} tried)")
+
+
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> Tuple[float, float]:
     """(translation error in metres, rotation error in degrees) between two 4x4 poses."""
     d = np.linalg.inv(np.asarray(truth, float)) @ np.asarray(estimate, float)
