@@ -46,7 +46,9 @@ def _load_model(args: argparse.Namespace):
         return load_pretrained(args.checkpoint, name=args.model), True
     args.model = args.model or "minkunext"
     torch.manual_seed(0)
-    print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
+    from .models import model_entry
+    if "baseline" not in model_entry(args.model).tags:  # training-free models have no weights
+        print(f"note: no --checkpoint given: {args.model} has untrained (random) weights")
     return create_model(args.model), False
 
 
