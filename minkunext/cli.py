@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import traceback
 from typing import List, Optional
+
+from .cli_checks import non_negative_int, positive_float, positive_int
 
 
 def _cmd_models(args: argparse.Namespace) -> int:
@@ -101,10 +105,12 @@ def _cmd_tuples(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from .data.synth.generate import generate_town
     overrides = {"sensor": args.sensor} if args.sensor else {}
-    if args.runs:
+    if args.runs is not None:
         overrides["runs"] = args.runs
     st = generate_town(args.out, args.preset, seed=args.seed, **overrides)
     _print_synth_stats(st)
+    if st.get("rebuilt"):
+        print(f"rebuilt {st['rebuilt']} submap file(s) that differed from what was written")
     print(f"area definition: {args.out}/{st['area'].folder}/area.json")
     return 0
 
@@ -221,27 +227,40 @@ def _cmd_embed(args: argparse.Namespace) -> int:
     if args.raw:
         frame = read_frame(args.frame) if args.frame else SubmapFrame(
             crop=args.crop, scale=_scale_arg(args.scale))
-    model, _ = _load_model(args)
-    files = []
-    for item in args.inputs:
-        p = Path(item)
-        files += sorted(q for q in p.iterdir() if q.is_file()) if p.is_dir() else [p]
+    from .cli_checks import input_files, name_items
+    files = input_files(args.inputs, "input")  # before the model: a bad name fails at once
     if not files:
-        raise FileNotFoundError(f"{args.inputs}: no input files")
-    clouds = []
+        raise FileNotFoundError(f"{' '.join(args.inputs)}: no input files (hidden and "
+                                "temporary files are skipped)")
+    model, _ = _load_model(args)
+    clouds, good, skipped = [], [], []
     for f in files:
         try:
             clouds.append(frame.apply(read_points(f, fmt=args.format)) if frame else read_submap(f))
-        except ValueError as e:
+            good.append(f)
+        except (ValueError, OSError) as e:
             msg = str(e)
-            raise ValueError(msg if msg.startswith(str(f)) else f"{f}: {msg}") from None
-    desc = embed_clouds(model, clouds, batch_size=args.batch_size, device=args.device,
-                        progress=True)
+            msg = msg if str(f) in msg else f"{f}: {msg}"
+            if not args.skip_bad:
+                if isinstance(e, OSError):
+                    raise
+                raise ValueError(msg) from None
+            skipped.append(msg)
+    for s in skipped:
+        print(f"skipped: {s}")
+    if not clouds:
+        raise ValueError(f"none of the {len(files)} input files could be read")
+    try:
+        desc = embed_clouds(model, clouds, batch_size=args.batch_size, device=args.device,
+                            progress=True)
+    except ValueError as e:  # clouds[i] -> the file it came from
+        raise ValueError(name_items(str(e), "clouds", good)) from None
     buf = io.BytesIO()
     extra = {"frame": np.array(frame.to_json())} if frame else {}
-    np.savez(buf, paths=np.array([str(f) for f in files]), descriptors=desc, **extra)
+    np.savez(buf, paths=np.array([str(f) for f in good]), descriptors=desc, **extra)
     atomic_write_bytes(args.out, buf.getvalue())
-    print(f"{len(files)} clouds -> descriptors {desc.shape} in {args.out}")
+    print(f"{len(good)} clouds -> descriptors {desc.shape} in {args.out}"
+          + (f"; skipped {len(skipped)} bad file(s)" if skipped else ""))
     return 0
 
 
@@ -437,23 +456,20 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     return 0
 
 
-def _device_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", default=None,
-                   help="cpu, cuda or cuda:N (default: cuda when available, else cpu)")
-
-
 def build_parser() -> argparse.ArgumentParser:
     # choice lists from the registries (benchmark areas, training protocols and presets, towns)
     from .data.pnv import AREAS, PROTOCOLS
     from .data.synth.generate import PRESETS as SYNTH_PRESETS
     from .training.config import PRESETS as TRAIN_PRESETS
     ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
+    ap.add_argument("--debug", action="store_true",
+                    help="show the traceback of an error (also MINKUNEXT_DEBUG=1)")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("models", help="list the registered models with their sizes")
     p.set_defaults(func=_cmd_models)
     p = sub.add_parser("smoke", help="embed generated clouds with an untrained model")
     p.add_argument("--model", default="minkunext")
-    p.add_argument("--clouds", type=int, default=4)
+    p.add_argument("--clouds", type=positive_int, default=4)
     p.set_defaults(func=_cmd_embed_smoke)
     areas = list(AREAS)
     p = sub.add_parser("evaluate", help="recall table of a model on a PointNetVLAD-layout folder")
@@ -462,11 +478,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"area names ({', '.join(areas)}) or area.json files of your own areas")
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model name (default minkunext)")
-    p.add_argument("--batch-size", type=int, default=16)
-    _device_argument(p)
+    p.add_argument("--batch-size", type=positive_int, default=16)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps, list them")
     p.add_argument("--out", help="folder for results.md, results.json, recall.png")
-    p.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+    p.add_argument("--bootstrap", type=positive_int, default=1000, metavar="N",
                    help="resamples of the queries for the 95 %% intervals (default 1000)")
     p.set_defaults(func=_cmd_evaluate)
     p = sub.add_parser("eval-sets", help="write the evaluation pickles of areas")
@@ -502,17 +519,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--preset", default="demo", choices=list(SYNTH_PRESETS))
     p.add_argument("--sensor", choices=["spinning", "pushbroom"])
-    p.add_argument("--runs", type=int)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--runs", type=positive_int)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.set_defaults(func=_cmd_synth)
     p = sub.add_parser("prepare", help="raw scans + poses -> benchmark submaps of one run")
     p.add_argument("--scans", required=True, help="folder of scans (sorted by name)")
     p.add_argument("--poses", required=True, help="KITTI pose file or pose CSV")
     p.add_argument("--out", required=True, help="area folder to write the run into")
     p.add_argument("--run", required=True, help="run folder name")
-    p.add_argument("--length", type=float, default=20.0)
-    p.add_argument("--spacing", type=float, default=10.0)
-    p.add_argument("--crop", type=float, default=25.0)
+    p.add_argument("--length", type=positive_float, default=20.0)
+    p.add_argument("--spacing", type=positive_float, default=10.0)
+    p.add_argument("--crop", type=positive_float, default=25.0)
     p.add_argument("--subdir", default="pointcloud_20m")
     p.add_argument("--csv", default="pointcloud_locations_20m.csv")
     p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")
@@ -530,26 +547,31 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("embed", help="descriptors of submaps (or raw scans with --raw) -> .npz")
     p.add_argument("inputs", nargs="+", help="files or folders of benchmark .bin submaps / scans")
     p.add_argument("--out", required=True, help="output .npz (paths, descriptors)")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip unreadable inputs, list them (the .npz holds the good ones)")
     p.add_argument("--raw", action="store_true",
                    help="inputs are raw metric scans, made into submaps by the submap frame "
                    "(--frame, or --crop / --scale; recorded in the .npz)")
     p.add_argument("--frame", help="with --raw: the frame of a prepared run (its "
                    "<subdir>.build.json), a frame JSON or an embed .npz")
-    p.add_argument("--crop", type=float, default=25.0, help="with --raw: crop half-size, metres")
+    p.add_argument("--crop", type=positive_float, default=25.0,
+                   help="with --raw: crop half-size, metres")
     p.add_argument("--scale", default="crop", help="with --raw: metres mapped to 1: 'crop' "
                    "(the crop; fixed cell size), 'max' (per scan, as the benchmark) or a number")
     p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
                    help=".bin layout of the scans where it cannot be told from the file")
     p.add_argument("--checkpoint")
     p.add_argument("--model", default=None)
-    p.add_argument("--batch-size", type=int, default=16)
-    _device_argument(p)
+    p.add_argument("--batch-size", type=positive_int, default=16)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.set_defaults(func=_cmd_embed)
     p = sub.add_parser("demo", help="the main job: synthetic town -> train -> recall table")
     p.add_argument("--out", default="minkunext-demo")
     p.add_argument("--preset", default="demo", choices=list(SYNTH_PRESETS),
                    help="synthetic town preset")
-    p.add_argument("--seed", type=int, default=0, help="another seed gives another town")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="another seed gives another town")
     p.add_argument("--config", default="demo", help="training preset or YAML file")
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="override training config keys")
     p.set_defaults(func=_cmd_demo)
@@ -561,24 +583,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", help="with --scans: KITTI pose file or pose CSV, one per scan")
     p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")
     p.add_argument("--run", default="run", help="with --scans: name of the run in the map")
-    p.add_argument("--length", type=float, default=20.0)
-    p.add_argument("--spacing", type=float, default=10.0)
-    p.add_argument("--crop", type=float, default=25.0)
+    p.add_argument("--length", type=positive_float, default=20.0)
+    p.add_argument("--spacing", type=positive_float, default=10.0)
+    p.add_argument("--crop", type=positive_float, default=25.0)
     p.add_argument("--scale", default="crop", help="metres mapped to 1: 'crop', 'max' or metres")
     p.add_argument("--subdir", default="pointcloud_20m", help="submap folder of each run")
     p.add_argument("--csv", default="pointcloud_locations_20m.csv", help="location CSV of each run")
     p.add_argument("--frame", help="submap frame JSON / build record, for runs without a record")
-    p.add_argument("--num-points", type=int, default=None,
+    p.add_argument("--num-points", type=positive_int, default=None,
                    help="points per submap for runs without a build record (default 4096)")
     p.add_argument("--kind", default="flat", choices=["flat", "ivfpq"])
-    p.add_argument("--nlist", type=int, default=0, help="IVF-PQ lists (0: about 4 sqrt(N))")
-    p.add_argument("--nprobe", type=int, default=16)
-    p.add_argument("--rerank", type=int, default=100,
+    p.add_argument("--nlist", type=non_negative_int, default=0,
+                   help="IVF-PQ lists (0: about 4 sqrt(N))")
+    p.add_argument("--nprobe", type=positive_int, default=16)
+    p.add_argument("--rerank", type=non_negative_int, default=100,
                    help="IVF-PQ: candidates re-ranked exactly on the stored descriptors")
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model (e.g. scan_context)")
-    p.add_argument("--batch-size", type=int, default=16)
-    _device_argument(p)
+    p.add_argument("--batch-size", type=positive_int, default=16)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps / scans")
     p.set_defaults(func=_cmd_index)
     p = sub.add_parser("localize", help="top-k map matches of query scans (table, --json)")
@@ -586,15 +610,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, help="map folder built by 'minkunext index'")
     p.add_argument("--raw", action="store_true",
                    help="queries are raw metric scans (put through the map's submap frame)")
-    p.add_argument("-k", type=int, default=5, help="matches per query")
-    p.add_argument("--rerank", type=int, default=None, help="override the map's re-rank depth")
+    p.add_argument("-k", type=positive_int, default=5, help="matches per query")
+    p.add_argument("--rerank", type=non_negative_int, default=None,
+                   help="override the map's re-rank depth")
     p.add_argument("--json", help="also write the matches here")
     p.add_argument("--frame", help="submap frame, only for maps that record none")
     p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
                    help=".bin layout of raw scans where it cannot be told from the file")
     p.add_argument("--checkpoint", help="default: the map's checkpoint")
     p.add_argument("--model", default=None, help="default: the map's model")
-    _device_argument(p)
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
+                   "available, else cpu)")
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable query files")
     p.set_defaults(func=_cmd_localize)
     return ap
@@ -604,11 +630,24 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     from .runtime import tune_cpu_allocator
     tune_cpu_allocator()
+    from .cli_checks import check_outputs, describe, is_input_error
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("MINKUNEXT_DEBUG") == "1"
     try:
+        check_outputs(args)  # output paths before any work
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, ImportError) as e:
-        print(f"minkunext {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:  # atomic writes have removed their temporary files
+        print(f"minkunext {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line on stderr; --debug shows the traceback
+        if debug:
+            traceback.print_exc()
+        if is_input_error(e):
+            print(f"minkunext {args.command}: error: {describe(e)}", file=sys.stderr)
+            return 2
+        print(f"minkunext {args.command}: internal error: {type(e).__name__}: {describe(e)} "
+              "(a bug: run with --debug or MINKUNEXT_DEBUG=1 for the traceback, please report "
+              "it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

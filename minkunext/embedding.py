@@ -1,6 +1,7 @@
 """Embedding of float clouds into descriptors with a model."""
 from __future__ import annotations
 
+import re
 from typing import Optional, Sequence, Union
 
 import numpy as np
@@ -53,7 +54,12 @@ def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_si
     try:
         with torch.inference_mode():
             for s in starts:
-                x = collate(clouds[s:s + batch_size], quantization_size, device=device, dtype=dtype)
+                try:
+                    x = collate(clouds[s:s + batch_size], quantization_size, device=device,
+                                dtype=dtype)
+                except ValueError as e:  # collate counts from the batch start: name clouds[i]
+                    raise ValueError(re.sub(r"^clouds\[(\d+)\]", lambda m: f"clouds["
+                                            f"{int(m.group(1)) + s}]", str(e))) from None
                 out.append(model(x).float().cpu().numpy())
                 x.manager.release()
     finally:

@@ -13,17 +13,9 @@ from typing import Optional, Tuple
 
 import numpy as np
 
+from ..keys import cell_keys as pack_cells  # integer cells [N, D] -> int64 keys (guarded)
+
 GROUND_CELL = 2.0
-
-
-def pack_cells(ij: np.ndarray) -> np.ndarray:
-    """Non-negative integer grid indices [N, D] -> one int64 key per row."""
-    ij = ij - ij.min(0)
-    span = ij.max(0) + 1
-    key = np.zeros(len(ij), dtype=np.int64)
-    for d in range(ij.shape[1]):
-        key = key * int(span[d]) + ij[:, d]
-    return key
 
 
 def _column_minima(xyz: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -76,6 +76,9 @@ def load_pretrained(source: StateSource, name: Optional[str] = None) -> nn.Modul
     where = str(source) if isinstance(source, (str, os.PathLike)) else "state_dict"
     obj = _load_file(source) if isinstance(source, (str, os.PathLike)) else source
     if isinstance(obj, Mapping) and obj.get("format") == FORMAT:
+        missing = [k for k in ("model_name", "model_config", "state_dict") if k not in obj]
+        if missing:
+            raise CheckpointError(f"{where}: minkunext checkpoint without {', '.join(missing)}")
         model = create_model(name or obj["model_name"], **obj["model_config"])
         check_and_load(model, obj["state_dict"], where)
         return model

@@ -12,10 +12,12 @@ from typing import Dict, Hashable, Optional, Tuple
 
 import torch
 
+from ..keys import KEY_LIMIT, keys_fit, pack_keys
+
 # Cells of any derived set stay within this many finest cells of the input's bounding box
 # (a stride-s output cell lies at most s - 1 below its children; kernel offsets reach r * d * ts).
 _PAD = 1 << 14
-_MAX_KEY = (1 << 62)
+_MAX_KEY = KEY_LIMIT
 _MAX_COORD = (1 << 62) - _PAD  # |coordinate| bound: padded box and keys stay inside int64
 
 
@@ -71,7 +73,8 @@ class CoordinateManager:
         self.span = torch.tensor([min(s, _MAX_KEY) for s in span], dtype=torch.long,
                                  device=coords.device)
         sx, sy, sz = span
-        if max(self.batch_size, 1) * sx * sy * sz >= _MAX_KEY:
+        self._span = (max(self.batch_size, 1), sx, sy, sz)
+        if not keys_fit(self._span, _MAX_KEY):
             raise ValueError(
                 "coords: spatial range too large to index (span "
                 f"{sx - 2 * _PAD - 1} x {sy - 2 * _PAD - 1} x {sz - 2 * _PAD - 1} cells, "
@@ -91,8 +94,7 @@ class CoordinateManager:
             coords[:, 0] < max(self.batch_size, 1))
         rel = torch.where(valid[:, None], rel, torch.zeros_like(rel))
         b = torch.where(valid, coords[:, 0], torch.zeros_like(coords[:, 0]))
-        key = ((b * self.span[0] + rel[:, 0]) * self.span[1] + rel[:, 1]) * self.span[2] + rel[:, 2]
-        return key, valid
+        return pack_keys([b, rel[:, 0], rel[:, 1], rel[:, 2]], self._span, _MAX_KEY), valid
 
     def key_delta(self, offsets: torch.Tensor) -> torch.Tensor:
         """Key step of spatial offsets [K, 3]: key(c + o) = key(c) + key_delta(o) inside the box."""

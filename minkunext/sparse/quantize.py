@@ -6,6 +6,7 @@ from typing import Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from ..keys import keys_fit, pack_keys
 from .tensor import SparseTensor
 
 ArrayLike = Union[np.ndarray, torch.Tensor]
@@ -32,11 +33,12 @@ def quantize(points: ArrayLike, cell_size: float) -> Tuple[torch.Tensor, torch.T
     cells = cells.to(torch.long)
     if cells.shape[0] == 0:
         return cells, torch.zeros(0, dtype=torch.long)
-    rel = cells - cells.min(0).values
-    span = rel.max(0).values + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
-        key = (rel[:, 0] * span[1] + rel[:, 1]) * span[2] + rel[:, 2]
-        uniq, inverse = torch.unique(key, return_inverse=True)
+    lo, hi = cells.min(0).values, cells.max(0).values
+    span = [int(h) - int(l) + 1 for h, l in zip(hi.tolist(), lo.tolist())]
+    if keys_fit(span):
+        rel = cells - lo
+        uniq, inverse = torch.unique(pack_keys([rel[:, 0], rel[:, 1], rel[:, 2]], span),
+                                     return_inverse=True)
     else:  # a huge extent: unique rows (slower)
         uniq, inverse = torch.unique(cells, dim=0, return_inverse=True)
     n = cells.shape[0]

@@ -14,6 +14,7 @@ import numpy as np
 from ..pnv.areas import Area
 from ..pnv.layout import PathLike
 from ...atomic import atomic_write_bytes
+from ..checksums import drop_damaged, record_digests
 from ..frame import SubmapFrame
 from ..submaps import SubmapOptions, build_submaps
 from .lidar import PushBroomLidar, RayCaster, SpinningLidar, objects_to_triangles, scan, sensor_offset
@@ -112,7 +113,7 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
     pitch = town.block + town.road
     extent = (-pitch, -pitch, town.size + pitch, town.size + pitch)
     stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
-             "train_submaps": 0}
+             "train_submaps": 0, "rebuilt": 0}
     for r in range(cfg.runs):
         rng = np.random.default_rng([cfg.seed, r])
         run = f"run_{r:02d}"
@@ -140,11 +141,15 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
                                                (TRAIN_DIR, TRAIN_CSV, cfg.train_spacing, "train")):
             opts = SubmapOptions(length=cfg.length, spacing=spacing, min_scan_points=10,
                                  frame=SubmapFrame(crop=cfg.crop, scale="max"))
+            folder, sums = root / area.folder / run / subdir, root / area.folder / run / (
+                subdir + ".sha256.json")  # resume keeps only files still as written
+            stats["rebuilt"] += len(drop_damaged(folder, sums))
             loc = build_submaps([_const(s) for s in scans], poses, root / area.folder, run,
                                 timestamps=stamps, options=opts, sensor_to_world=calib,
                                 csv_name=csv_name, subdir=subdir, skip_bad=True,
                                 progress=progress, reported_positions=reported,
                                 prevoxel=0.05, memo=memo)
+            record_digests(folder, [f"{t}.bin" for t in loc.timestamps], sums)
             stats[f"{key}_submaps"] += len(loc)
         stats["prep_s"] += time.perf_counter() - t1
     stats["rays_per_s"] = stats["rays"] / max(stats["sim_s"], 1e-9)

@@ -1,0 +1,178 @@
+"""Checks for the ``minkunext`` command: argument types that validate ranges at parse time,
+output paths checked before any work, folder listings without hidden or temporary files, and
+the one-line description of an error."""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import traceback
+from pathlib import Path
+from typing import Iterable, List, Optional, Sequence
+
+_PACKAGE = str(Path(__file__).resolve().parent)
+
+
+def _number(text: str, kind, what: str):
+    try:
+        value = kind(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    v = _number(text, int, "an integer >= 1")
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    v = _number(text, int, "an integer >= 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    v = _number(text, float, "a finite number > 0")
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    v = _number(text, float, "a finite number >= 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return v
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output(path: Optional[str], flag: str, folder: bool) -> None:
+    """ValueError naming ``flag`` unless ``path`` can be written as a file (``folder=False``) or
+    a folder: no folder where a file goes (or the reverse), a writable folder above it."""
+    if path is None:
+        return
+    p = Path(path)
+    if not str(path):
+        raise ValueError(f"{flag}: empty path")
+    if folder and p.exists() and not p.is_dir():
+        raise ValueError(f"{flag} {p}: exists and is not a folder")
+    if not folder and p.is_dir():
+        raise ValueError(f"{flag} {p}: is a folder, expected a file path")
+    top = _existing_ancestor(p if folder else p.parent)
+    if not top.is_dir():
+        raise ValueError(f"{flag} {p}: {top} is a file, not a folder")
+    if not os.access(top, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {p}: {top} is not writable")
+
+
+# command -> (attribute, flag, is a folder) of the paths it writes
+OUTPUTS = {"embed": [("out", "--out", False)], "evaluate": [("out", "--out", True)],
+           "eval-sets": [("out", "--out", True)],
+           "tuples": [("out", "--out", False), ("pickle", "--pickle", False)],
+           "synth": [("out", "--out", True)], "prepare": [("out", "--out", True)],
+           "demo": [("out", "--out", True)], "train": [("out", "--out", True)],
+           "index": [("out", "--out", True)], "localize": [("json", "--json", False)]}
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """:func:`check_output` on every output path of the command, before it does any work."""
+    for attr, flag, folder in OUTPUTS.get(getattr(args, "command", None), []):
+        check_output(getattr(args, attr, None), flag, folder)
+
+
+def is_leftover(p: Path) -> bool:
+    """Hidden files and temporary leftovers (``.x.bin.123.tmp``, ``x~``, ``x.part``)."""
+    n = p.name
+    return n.startswith(".") or n.endswith((".tmp", "~", ".part", ".swp"))
+
+
+def folder_files(folder: Path, suffixes: Optional[Sequence[str]] = None) -> List[Path]:
+    """Regular files of ``folder`` sorted by name, without hidden files and temporary leftovers
+    (optionally only those with one of ``suffixes``, lower case)."""
+    return sorted(q for q in Path(folder).iterdir() if q.is_file() and not is_leftover(q)
+                  and (suffixes is None or q.suffix.lower() in suffixes))
+
+
+def input_files(items: Iterable[str], what: str = "input") -> List[Path]:
+    """Files named by ``items`` (folders expanded with :func:`folder_files`); a name that is
+    neither raises FileNotFoundError naming it."""
+    files: List[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            files += folder_files(p)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise FileNotFoundError(f"{p}: {what} not found")
+    return files
+
+
+INPUT_ERRORS = (ValueError, OSError, ImportError, KeyError, ZeroDivisionError, MemoryError)
+
+
+def _ours(tb) -> Optional[traceback.FrameSummary]:
+    """The innermost frame of the traceback that is in this package."""
+    frames = [f for f in traceback.extract_tb(tb) if f.filename.startswith(_PACKAGE)]
+    return frames[-1] if frames else None
+
+
+def is_input_error(e: BaseException) -> bool:
+    """An error to report in one line (exit 2): our checks' errors and the OS's, a key missing
+    from an input read by our code, arithmetic on a zero input, memory or GPU memory."""
+    if any(c.__name__ == "OutOfMemoryError" for c in type(e).__mro__):
+        return True
+    if not isinstance(e, INPUT_ERRORS):
+        return False
+    if isinstance(e, (KeyError, ZeroDivisionError)):
+        f = traceback.extract_tb(e.__traceback__)
+        return bool(f) and f[-1].filename.startswith(_PACKAGE)  # raised in our code
+    return True
+
+
+def describe(e: BaseException) -> str:
+    """One line naming the input of ``e`` where the error carries it."""
+    if isinstance(e, OSError) and e.filename is not None:
+        two = f" -> {e.filename2}" if e.filename2 is not None else ""
+        return f"{e.filename}{two}: {e.strerror or e}"
+    where = _ours(e.__traceback__)
+    at = f" (in {Path(where.filename).stem}.{where.name})" if where else ""
+    if isinstance(e, KeyError):
+        key = e.args[0] if e.args else "?"
+        return f"missing key {key!r} in the input{at}"
+    if isinstance(e, ZeroDivisionError):
+        return f"division by zero{at}: an argument or input that must not be 0 is 0"
+    if isinstance(e, MemoryError) or type(e).__name__ == "OutOfMemoryError":
+        first = (str(e).splitlines() or [""])[0]
+        return "out of memory" + (f" ({first})" if first else "") + \
+            "; try a smaller --batch-size or input"
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text
+
+
+def name_items(message: str, label: str, names: Sequence) -> str:
+    """``message`` with a leading ``label[i, j]`` replaced by the names of items i, j."""
+    m = re.match(rf"{re.escape(label)}\[([\d, ]+)\]", message)
+    if not m:
+        return message
+    idx = [int(v) for v in m.group(1).split(",") if v.strip()]
+    if not all(0 <= i < len(names) for i in idx):
+        return message
+    return ", ".join(str(names[i]) for i in idx) + message[m.end():]
