@@ -5,12 +5,13 @@ embedding, search) against a 10,000-submap map.
 Part 1 (``--n``, default 1 M): route-like descriptors (random walks, see retrieval.py), queries =
 perturbed map entries; recall@1 vs exact = how often the top-1 equals exact search's top-1;
 query time per query, one query at a time (as ``localize`` does).
-Part 2 (``--map-size``, default 10,000): a map of the full MinkUNeXt's descriptor size; a raw
-metric scan (street with ground, about 30 k points) through the map's submap frame, the full
-network (untrained weights: the time does not depend on them), flat search + the same with IVF-PQ.
+Part 2 (``--map-size``, default 10,000): a map of the network's descriptor size; raw metric
+scans (street with ground, 30 k points) through the default submap frame, the network
+(``--split-model full`` as released or ``demo`` width; untrained weights: the time does not depend
+on them), then flat and IVF-PQ (+ exact re-rank) search.
 
 Run: python benchmarks/localize.py [--n 1000000] [--queries 200] [--map-size 10000]
-     [--skip-large] [--skip-split] [--threads 2]
+     [--skip-large] [--skip-split] [--split-model full|demo] [--threads 2]
 """
 from __future__ import annotations
 
@@ -82,43 +83,52 @@ def split(args) -> None:
     from minkunext.data.frame import SubmapFrame
     from minkunext.embedding import embed_clouds
     from minkunext.models import create_model
+    from minkunext.training.config import PRESETS
     torch.manual_seed(0)
-    model = create_model("minkunext")
+    options = {} if args.split_model == "full" else dict(PRESETS["demo"].model_options)
+    model = create_model("minkunext", **options)
     dim = model.descriptor_dim
     db, _ = make_routes(args.map_size, dim, 1, seed=1)
+    maps = {kind: synthetic_map(db, IndexOptions(kind=kind, nprobe=args.nprobe), "minkunext")
+            for kind in ("flat", "ivfpq")}
+    for pm in maps.values():
+        pm.index()
     frame = SubmapFrame()
     rng = np.random.default_rng(0)
-    scans = [_raw_scan(rng) for _ in range(args.split_queries)]
-    for kind in ("flat", "ivfpq"):
-        pm = synthetic_map(db, IndexOptions(kind=kind, nprobe=args.nprobe), "minkunext")
-        pm.index()
-        rows = []
-        for s in scans:
-            t0 = time.perf_counter()
-            sub = frame.apply(s)
-            t1 = time.perf_counter()
-            d = embed_clouds(model, [sub], batch_size=1)
-            t2 = time.perf_counter()
-            pm.search(d, 5)
-            t3 = time.perf_counter()
-            rows.append((t1 - t0, t2 - t1, t3 - t2))
-        med = np.median(np.array(rows[1:] or rows), axis=0)  # first query warms up
-        print(f"localize split, {args.map_size:,}-submap map ({kind}, {dim}-d), raw scan of "
-              f"{len(scans[0]):,} points, median of {max(len(rows) - 1, 1)}: preprocessing "
-              f"{med[0] * 1e3:.0f} ms, embedding {med[1] * 1e3:.0f} ms, search "
-              f"{med[2] * 1e3:.1f} ms, total {med.sum() * 1e3:.0f} ms")
+    rows = []
+    for _ in range(args.split_queries):
+        scan = _raw_scan(rng)
+        t0 = time.perf_counter()
+        sub = frame.apply(scan)
+        t1 = time.perf_counter()
+        d = embed_clouds(model, [sub], batch_size=1)
+        t2 = time.perf_counter()
+        maps["flat"].search(d, 5)
+        t3 = time.perf_counter()
+        maps["ivfpq"].search(d, 5)
+        t4 = time.perf_counter()
+        rows.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3))
+    med = np.median(np.array(rows[1:] or rows), axis=0)  # the first query warms up
+    n = sum(p.numel() for p in model.parameters())
+    print(f"localize split, {args.map_size:,}-submap map of {dim}-d descriptors, MinkUNeXt "
+          f"{args.split_model} ({n / 1e6:.2f} M params), raw scans of {len(scan):,} points, "
+          f"median of {max(len(rows) - 1, 1)}: preprocessing {med[0] * 1e3:.0f} ms, embedding "
+          f"{med[1] * 1e3:.0f} ms, search flat {med[2] * 1e3:.1f} ms / IVF-PQ + re-rank 100 "
+          f"{med[3] * 1e3:.1f} ms; total (flat) {(med[0] + med[1] + med[2]) * 1e3:.0f} ms")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
-    ap.add_argument("--dim", type=int, default=256)
+    ap.add_argument("--dim", type=int, default=512, help="MinkUNeXt's descriptor size")
     ap.add_argument("--queries", type=int, default=200)
     ap.add_argument("--k", type=int, default=5)
     ap.add_argument("--nprobe", type=int, default=16)
     ap.add_argument("--rerank", type=int, nargs="+", default=[0, 25, 100, 400])
     ap.add_argument("--map-size", type=int, default=10_000)
     ap.add_argument("--split-queries", type=int, default=6)
+    ap.add_argument("--split-model", choices=["full", "demo"], default="full",
+                    help="full: MinkUNeXt as released; demo: the demo preset's reduced width")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-large", action="store_true")
     ap.add_argument("--skip-split", action="store_true")

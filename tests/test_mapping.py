@@ -273,3 +273,37 @@ def test_cli_localize_uses_the_maps_checkpoint_and_refuses_changed_weights(runs,
     save_checkpoint(small_model(seed=3), ckpt)  # the file now holds other weights
     assert main(["localize", str(q), "--map", str(out)]) == 2
     assert "weights differ from the map's model" in capsys.readouterr().err
+
+
+def test_cli_index_from_scans_and_poses(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    xs = np.arange(0.0, 60.0, 2.0)
+    scans, _ = scans_along(street_world(rng, 80.0), xs)
+    d = tmp_path / "scans"
+    d.mkdir()
+    for i, s in enumerate(scans):
+        np.save(d / f"{i:04d}.npy", s)
+    (d / ".0000.npy.tmp").write_bytes(b"leftover")  # hidden leftovers are not scans
+    poses = tmp_path / "poses.csv"
+    poses.write_text("timestamp,x,y,z,yaw\n" + "".join(f"{i},{x},0,0,0\n"
+                                                      for i, x in enumerate(xs)))
+    frame = tmp_path / "frame.json"
+    frame.write_text(FRAME.to_json())
+    out = tmp_path / "scan_map"
+    base = ["index", "--scans", str(d), "--out", str(out), "--model", "scan_context"]
+    assert main(base) == 2
+    assert "--poses is needed" in capsys.readouterr().err
+    short = tmp_path / "short.csv"
+    short.write_text("timestamp,x,y\n0,0,0\n1,2,0\n")
+    assert main(base + ["--poses", str(short)]) == 2
+    assert "2 poses for 30 scans" in capsys.readouterr().err
+    assert not out.exists() or not (out / "map.json").exists()
+    assert main(base + ["--poses", str(poses), "--frame", str(frame), "--length", "10",
+                        "--spacing", "10"]) == 0
+    pm = PlaceMap.load(out)
+    assert len(pm) == 5 and pm.meta["frame"] == FRAME.to_dict()
+    np.testing.assert_allclose(pm.positions[:, 1], [4, 14, 24, 34, 44])
+    assert main(["localize", str(d / "0012.npy"), "--map", str(out), "--raw", "-k", "1",
+                 "--json", str(tmp_path / "l.json")]) == 0
+    top = json.loads((tmp_path / "l.json").read_text())["queries"][0]["matches"][0]
+    assert top["easting"] == 24.0
