@@ -1,5 +1,6 @@
 """Two gloo processes give the loss and parameter update of one process on the same global batch."""
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -63,3 +64,43 @@ def test_two_process_step_equals_single_process(tmp_path):
         assert abs(got["loss"] - loss) < 1e-9
         for k, v in params.items():
             assert torch.allclose(got["params"][k], v, atol=1e-6, rtol=0), (r, k)
+
+
+def _fit(root: str, out: str, dist_ctx=None):
+    from minkunext.data.pnv.tuples import area_training_tuples
+    from minkunext.training.config import load_config
+    from minkunext.training.trainer import Trainer
+    from training_fixtures import toy_training_area
+    area = toy_training_area(Path(root))
+    cfg = load_config("tiny", ["device=cpu"])
+    return Trainer(cfg, area_training_tuples(root, area), root, out, dist=dist_ctx,
+                   progress=False).fit()
+
+
+def _trainer_worker(rank, world, init_file, root, out):
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    torch.set_num_threads(1)
+    try:
+        _fit(root, out, DistContext(rank, world))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.skipif(not dist.is_available(), reason="torch.distributed not available")
+def test_two_process_trainer_equals_single_process(tmp_path):
+    """Trainer.fit under 2 gloo processes (each embeds half of every batch) ends at the weights
+    of one process training on the same batches."""
+    root = str(tmp_path / "data")
+    mp.spawn(_trainer_worker, args=(2, str(tmp_path / "init"), root, str(tmp_path / "two")),
+             nprocs=2, join=True)
+    one = _fit(root, str(tmp_path / "one"))
+    assert one["status"] == "completed" and one["steps"] > 2
+    a = torch.load(tmp_path / "one" / "model.pth", weights_only=True)["state_dict"]
+    b = torch.load(tmp_path / "two" / "model.pth", weights_only=True)["state_dict"]
+    torch.manual_seed(0)
+    start = create_model("minkunext", planes=(4, 4, 8, 8, 8, 8, 4, 4), init_dim=4,
+                         descriptor_dim=16).state_dict()
+    weights = [k for k in a if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert max(float((a[k] - start[k]).abs().max()) for k in weights) > 1e-3  # training moved them
+    for k in weights:
+        assert torch.allclose(a[k], b[k], atol=1e-5, rtol=1e-4), k

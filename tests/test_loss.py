@@ -48,10 +48,16 @@ def random_case(b=12, d=5, seed=0, p_pos=0.3, p_neg=0.5):
     return emb, pos, neg
 
 
+# max_elements: one block for the whole batch (default), one query a block, 5 queries a block
+BLOCKS = [1 << 22, 1, 5 * 4 * 12]
+
+
+@pytest.mark.parametrize("max_elements", BLOCKS)
 @pytest.mark.parametrize("tau,k,seed", [(0.01, 4, 0), (0.1, 4, 1), (0.5, 2, 2), (0.05, 1, 3)])
-def test_value_matches_brute_force(tau, k, seed):
+def test_value_matches_brute_force(tau, k, seed, max_elements):
     emb, pos, neg = random_case(seed=seed)
-    loss, stats = TruncatedSmoothAP(tau, k)(torch.tensor(emb), torch.tensor(pos), torch.tensor(neg))
+    loss, stats = TruncatedSmoothAP(tau, k, max_elements)(
+        torch.tensor(emb), torch.tensor(pos), torch.tensor(neg))
     ref = brute_force_tsap(emb, pos, neg, tau, k)
     assert abs(float(loss) - ref) < 1e-10
     assert abs(stats["ap"] - (1 - ref)) < 1e-10
@@ -63,11 +69,12 @@ def test_value_matches_brute_force(tau, k, seed):
     assert stats["negative_distance"] == pytest.approx(dist[neg].mean())
 
 
+@pytest.mark.parametrize("max_elements", [1 << 22, 1, 3 * 4 * 8])
 @pytest.mark.parametrize("tau,seed", [(0.1, 4), (0.5, 5)])
-def test_gradient_matches_finite_differences(tau, seed):
+def test_gradient_matches_finite_differences(tau, seed, max_elements):
     emb, pos, neg = random_case(b=8, d=3, seed=seed)
     x = torch.tensor(emb, requires_grad=True)
-    loss, _ = TruncatedSmoothAP(tau, 4)(x, torch.tensor(pos), torch.tensor(neg))
+    loss, _ = TruncatedSmoothAP(tau, 4, max_elements)(x, torch.tensor(pos), torch.tensor(neg))
     loss.backward()
     eps = 1e-6
     fd = np.zeros_like(emb)

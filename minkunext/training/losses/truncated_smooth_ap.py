@@ -1,7 +1,7 @@
 """Truncated Smooth-AP (MinkLoc3Dv2's ranking loss, as MinkUNeXt trains with it)."""
 from __future__ import annotations
 
-from typing import Dict, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 
@@ -31,6 +31,54 @@ def _check(embeddings: torch.Tensor, positives_mask: torch.Tensor,
         raise ValueError("positives_mask / negatives_mask: must be False on the diagonal")
 
 
+def _ap_rows(emb: torch.Tensor, rows: slice, pos: torch.Tensor, neg: torch.Tensor, tau: float,
+             k: int) -> torch.Tensor:
+    """AP of the queries ``rows`` (all of them; rows without a positive give 0) [len(rows)]."""
+    s = -torch.cdist(emb[rows], emb, compute_mode="donot_use_mm_for_euclid_dist")  # [Q, B]
+    pos, neg = pos[rows], neg[rows]
+    s_pos = s.detach().masked_fill(~pos, float("-inf"))
+    top = torch.topk(s_pos, k=k, dim=1, largest=True, sorted=True).indices  # [Q, k]
+    n_pos = pos.sum(1)
+    # sig[q, j, z] = sigmoid((s_qz - s_q,top[q,j]) / tau)
+    sig = _sigmoid(s.unsqueeze(1) - s.gather(1, top).unsqueeze(2), tau)
+    pos_others = pos.unsqueeze(1).expand_as(sig).clone().scatter_(2, top.unsqueeze(2), False)
+    rank_p = (sig * pos_others).sum(2) + 1.0
+    rank_all = rank_p + (sig * neg.unsqueeze(1)).sum(2)
+    valid = torch.arange(k, device=emb.device).unsqueeze(0) < n_pos.unsqueeze(1)  # [Q, k]
+    n_valid = valid.sum(1).clamp_min(1)
+    return ((rank_p / rank_all) * valid).sum(1) / n_valid
+
+
+def _blocks(b: int, k: int, max_elements: int) -> List[slice]:
+    rows = max(1, max_elements // max(1, k * b))
+    return [slice(r, min(b, r + rows)) for r in range(0, b, rows)]
+
+
+class _BlockwiseMeanAP(torch.autograd.Function):
+    """Mean AP over the used queries, computed over blocks of queries so that the [Q, k, B]
+    temporaries of one block only exist at a time; the backward pass recomputes each block."""
+
+    @staticmethod
+    def forward(ctx, emb, pos, neg, tau, k, n_used, blocks):
+        with torch.no_grad():
+            total = sum(_ap_rows(emb, r, pos, neg, tau, k).sum() for r in blocks)
+        ctx.save_for_backward(emb, pos, neg)
+        ctx.args = (tau, k, n_used, blocks)
+        return total / n_used
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        emb, pos, neg = ctx.saved_tensors
+        tau, k, n_used, blocks = ctx.args
+        grad = torch.zeros_like(emb)
+        leaf = emb.detach().requires_grad_(True)
+        for r in blocks:
+            with torch.enable_grad():
+                part = _ap_rows(leaf, r, pos, neg, tau, k).sum()
+            grad += torch.autograd.grad(part, leaf)[0]
+        return grad * (grad_out / n_used), None, None, None, None, None, None
+
+
 class TruncatedSmoothAP:
     """``1 - mean AP`` over the queries of a batch with at least one positive.
 
@@ -38,16 +86,22 @@ class TruncatedSmoothAP:
     ``rank_P = 1 + sum_{z in P, z != p} sig((s_qz - s_qp) / tau)``, ``rank_all = rank_P + sum_{z in
     N} sig(...)``; AP_q is the mean of ``rank_P / rank_all`` over the chosen (existing) positives.
     Items neither positive nor negative of q take no part. ``s`` is the negative Euclidean distance.
+    Queries are processed in blocks of at most ``max_elements / (k B)`` rows (forward and a
+    recomputing backward), so memory grows as B^2, not k B^2 times the autograd tape.
     """
 
-    def __init__(self, tau: float = 0.01, positives_per_query: int = 4):
+    def __init__(self, tau: float = 0.01, positives_per_query: int = 4,
+                 max_elements: int = 1 << 22):
         if not tau > 0:
             raise ValueError(f"tau: expected > 0, got {tau!r}")
         if int(positives_per_query) != positives_per_query or positives_per_query < 1:
             raise ValueError(f"positives_per_query: expected a positive integer, got "
                              f"{positives_per_query!r}")
+        if int(max_elements) != max_elements or max_elements < 1:
+            raise ValueError(f"max_elements: expected a positive integer, got {max_elements!r}")
         self.tau = float(tau)
         self.positives_per_query = int(positives_per_query)
+        self.max_elements = int(max_elements)
 
     def __call__(self, embeddings: torch.Tensor, positives_mask: torch.Tensor,
                  negatives_mask: torch.Tensor) -> Tuple[torch.Tensor, Dict[str, float]]:
@@ -57,29 +111,20 @@ class TruncatedSmoothAP:
         neg = negatives_mask.to(device)
         emb = embeddings if embeddings.dtype == torch.float64 else embeddings.float()
         b = emb.shape[0]
-        s = euclidean_similarity(emb)
         k = min(self.positives_per_query, b)
-        s_pos = s.detach().masked_fill(~pos, float("-inf"))
-        top = torch.topk(s_pos, k=k, dim=1, largest=True, sorted=True).indices  # [B, k]
         n_pos = pos.sum(1)
-        # sig[q, j, z] = sigmoid((s_qz - s_q,top[q,j]) / tau)
-        sig = _sigmoid(s.unsqueeze(1) - s.gather(1, top).unsqueeze(2), self.tau)
-        not_self = torch.ones_like(sig).scatter_(2, top.unsqueeze(2), 0.0)
-        rank_p = (sig * (pos.unsqueeze(1) * not_self)).sum(2) + 1.0
-        rank_all = rank_p + (sig * neg.unsqueeze(1)).sum(2)
-        valid = torch.arange(k, device=device).unsqueeze(0) < n_pos.unsqueeze(1)  # [B, k]
-        n_valid = valid.sum(1)
-        use = n_valid > 0
-        stats: Dict[str, float] = {"num_queries": int(use.sum()), "batch_size": b}
-        if not bool(use.any()):
+        n_used = int((n_pos > 0).sum())
+        stats: Dict[str, float] = {"num_queries": n_used, "batch_size": b}
+        if n_used == 0:
             raise ValueError("positives_mask: no query of the batch has a positive")
-        ap = ((rank_p / rank_all) * valid)[use].sum(1) / n_valid[use]
-        loss = 1.0 - ap.mean()
+        blocks = _blocks(b, k, self.max_elements)
+        ap = _BlockwiseMeanAP.apply(emb, pos, neg, self.tau, k, n_used, blocks)
+        loss = 1.0 - ap
         with torch.no_grad():
-            d = -s.detach()
+            d = -euclidean_similarity(emb.detach())
             n_neg = neg.sum(1)
             stats.update({
-                "loss": float(loss), "ap": float(ap.mean()),
+                "loss": float(loss), "ap": float(ap),
                 "positives_per_query": float(n_pos.float().mean()),
                 "negatives_per_query": float(n_neg.float().mean()),
                 "positive_distance": float(d[pos].mean()) if bool(pos.any()) else float("nan"),
