@@ -186,10 +186,13 @@ def test_index_arguments_are_checked(kwargs, name):
         DescriptorIndex(**kw)
 
 
-def test_ivfpq_short_lists_raise_instead_of_minus_one():
+def test_ivfpq_short_lists_visit_more_lists_instead_of_minus_one():
+    """1 of 16 lists holds ~19 of 300 rows: FAISS pads the 250 asked for with -1 (which
+    Python reads as the last row)."""
     index = DescriptorIndex(16, "ivfpq", nlist=16, m=4, nbits=4, nprobe=1).add(_db())
-    with pytest.raises(ValueError, match=r"nprobe: the 1 inverted list\(s\) visited"):
-        index.search(_db(2), 250)
+    _, idx = index.search(_db(3, seed=5), 250)
+    assert idx.shape == (3, 250) and (idx >= 0).all() and (idx < 300).all()
+    assert all(len(set(row)) == 250 for row in idx.tolist()) and index.index.nprobe == 1
 
 
 # ---- models: NaN weights and NaN descriptors ---------------------------------------------------

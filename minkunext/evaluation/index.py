@@ -53,7 +53,8 @@ class DescriptorIndex:
 
     def search(self, queries: np.ndarray, k: int) -> Tuple[np.ndarray, np.ndarray]:
         """(squared L2 distances, indices) [len(queries), k]; every index is a row of the
-        index (ValueError instead of FAISS's -1 'no result')."""
+        index (IVF-PQ visits more lists for a query whose ``nprobe`` lists hold fewer than k,
+        instead of FAISS's -1 'no result')."""
         k = positive_int(k, "k")
         if k > len(self):
             raise ValueError(f"k: {k} neighbours asked of an index holding {len(self)} "
@@ -61,14 +62,21 @@ class DescriptorIndex:
         a = check_descriptors(queries, "queries", self.dim)
         check_float32_range(a, "queries")
         q = np.ascontiguousarray(a, dtype=np.float32)
+        nprobe = positive_int(self.nprobe, "nprobe")
         if self.kind == "ivfpq":
-            self.index.nprobe = positive_int(self.nprobe, "nprobe")
+            self.index.nprobe = nprobe
         dist, idx = self.index.search(q, k)
-        if (idx < 0).any():
-            row = int(np.nonzero((idx < 0).any(axis=1))[0][0])
-            raise ValueError(f"nprobe: the {self.nprobe} inverted list(s) visited hold fewer "
-                             f"than k={k} descriptors for query row {row}; raise nprobe or "
-                             "lower k")
+        short = np.nonzero((idx < 0).any(axis=1))[0]
+        nlist = int(getattr(self.index, "nlist", 1))
+        while len(short) and nprobe < nlist:  # lists visited hold < k: visit more, never -1
+            nprobe = min(2 * nprobe, nlist)
+            self.index.nprobe = nprobe
+            dist[short], idx[short] = self.index.search(q[short], k)
+            short = short[(idx[short] < 0).any(axis=1)]
+        if self.kind == "ivfpq":
+            self.index.nprobe = self.nprobe
+        if len(short):
+            raise ValueError(f"k: fewer than {k} neighbours found for query row {int(short[0])}")
         return dist, idx
 
     def __len__(self) -> int:
