@@ -427,15 +427,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         raise ValueError(f"-k: expected >= 1, got {args.k}")
     pm = PlaceMap.load(args.map)
     model, _ = _map_model(args, pm.meta)
-    files = []
-    for item in args.queries:
-        p = Path(item)
-        if p.is_dir():
-            files += sorted(q for q in p.iterdir() if q.is_file() and not q.name.startswith("."))
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise FileNotFoundError(f"{p}: query scan not found")
+    from .cli_checks import input_files
+    files = input_files(args.queries, "query scan")  # hidden / temporary files skipped
     if not files:
         raise FileNotFoundError(f"{args.queries}: no query files")
     frame = read_frame(args.frame) if args.frame else None

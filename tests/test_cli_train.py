@@ -4,7 +4,7 @@ import json
 import pytest
 
 from minkunext.cli import main
-from minkunext.data.synth.generate import area_to_json
+from minkunext.data.pnv.areas import area_to_json
 from training_fixtures import toy_training_area
 
 

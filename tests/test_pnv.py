@@ -338,3 +338,22 @@ def test_refined_protocol_uses_12_5_m_for_every_area_oxford_included(tmp_path):
     assert len(baseline) == 4 and baseline.positives(0).tolist() == []  # 11 m > 10 m
     # non-negatives within 50 m in both
     assert refined.non_negatives(8).tolist() == [8, 10] and baseline.non_negatives(0).tolist() == [0, 2]
+
+
+def test_area_json_io_lives_with_the_areas(tmp_path):
+    import subprocess
+    import sys
+    from minkunext.data.pnv.areas import area_to_json, find_area, get_area, load_area
+    area = _toy_area(tmp_path, runs=1, per_run=2)
+    (tmp_path / "toy" / "area.json").write_bytes(area_to_json(area))
+    assert load_area(tmp_path / "toy" / "area.json") == area
+    assert get_area(str(tmp_path / "toy" / "area.json")) == area == find_area(tmp_path, "toy")
+    assert find_area(tmp_path, "nothing") is None
+    (tmp_path / "bad.json").write_text('{"name": "x", "colour": 3}')
+    with pytest.raises(ValueError, match=r"bad.json: not an area definition \(unknown field\(s\) \['colour'\]\)"):
+        load_area(tmp_path / "bad.json")
+    # the benchmark package does not pull in the simulator (no cycle)
+    code = ("import sys, minkunext.data.pnv as p; p.get_area('oxford'); "
+            "print(any(m.startswith('minkunext.data.synth') for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

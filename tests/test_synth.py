@@ -7,7 +7,8 @@ pytest.importorskip("embreex")
 from minkunext.data.pnv import build_evaluation_sets, read_submap  # noqa: E402
 from minkunext.data.pnv.tuples import area_training_tuples  # noqa: E402
 from minkunext.data.synth.difficulty import difficulty_report, overlap_score  # noqa: E402
-from minkunext.data.synth.generate import generate_town, load_area  # noqa: E402
+from minkunext.data.pnv.areas import load_area  # noqa: E402
+from minkunext.data.synth.generate import generate_town  # noqa: E402
 from minkunext.data.synth.lidar import (Box, PushBroomLidar, RayCaster, SpinningLidar,  # noqa: E402
                                         objects_to_triangles, scan)
 from minkunext.data.synth.town import make_town, run_objects  # noqa: E402

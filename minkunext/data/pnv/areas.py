@@ -1,9 +1,13 @@
 """Declarative definitions of the benchmark's areas: folders, CSVs, runs, test rectangles and
-distance thresholds. A synthetic town or a user's recordings plug in as one more ``Area``."""
+distance thresholds, and their JSON files. A synthetic town or a user's recordings plug in as one
+more ``Area``."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Dict, Optional, Tuple
+import json
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Dict, Optional, Tuple, Union
 
 OXFORD_TEST_RUNS = (
     "2014-11-14-16-34-33", "2014-11-18-13-20-12", "2014-12-02-15-30-08", "2014-12-09-13-21-02",
@@ -69,10 +73,39 @@ def get_area(area) -> Area:
     """An Area by name, by the path of its JSON definition, or the Area itself."""
     if isinstance(area, Area):
         return area
-    if isinstance(area, str) and area.endswith(".json"):
-        from ..synth.generate import load_area
+    if isinstance(area, (str, os.PathLike)) and str(area).endswith(".json"):
         return load_area(area)
     if area not in AREAS:
         raise ValueError(f"area: unknown {area!r}, expected one of {sorted(AREAS)}, an area.json "
                          "or an Area")
     return AREAS[area]
+
+
+def area_to_json(area: Area) -> bytes:
+    """An Area as JSON (the ``area.json`` written next to a generated town)."""
+    return json.dumps(asdict(area), indent=1).encode()
+
+
+def load_area(path: Union[str, os.PathLike]) -> Area:
+    """An Area from its JSON file; unknown or missing fields are refused naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: area file not found")
+    try:
+        d = json.loads(path.read_text())
+        if not isinstance(d, dict):
+            raise ValueError(f"expected a JSON object, got {type(d).__name__}")
+        unknown = sorted(set(d) - {f.name for f in fields(Area)})
+        if unknown:
+            raise ValueError(f"unknown field(s) {unknown}")
+        d["test_runs"] = tuple(d["test_runs"]) if d.get("test_runs") else None
+        d["test_centres"] = tuple(tuple(float(v) for v in c) for c in d.get("test_centres", ()))
+        return Area(**d)
+    except (ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: not an area definition ({e})") from None
+
+
+def find_area(root: Union[str, os.PathLike], folder: str = "synth") -> Optional[Area]:
+    """The Area defined by ``root/folder/area.json``, or None where there is none."""
+    path = Path(root) / folder / "area.json"
+    return load_area(path) if path.is_file() else None

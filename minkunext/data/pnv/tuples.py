@@ -6,19 +6,39 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Sequence, Union
+from typing import Any, Dict, List, Sequence, Union
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ...atomic import atomic_write_bytes
-from ..safe_pickle import TrainingTuple, dump, safe_load
+from ..safe_pickle import dump, safe_load
 from .areas import Area, get_area
 from .layout import PathLike, in_test_region, list_runs, read_locations, submap_path
 
 PROTOCOLS = {"baseline": ("oxford",), "refined": ("oxford", "university", "residential")}
 # positives radius of every element of a protocol's training set (None: each area's own, 10 m)
 PROTOCOL_POSITIVE_RADIUS = {"baseline": None, "refined": 12.5}
+
+
+class TrainingTuple:
+    """A MinkLoc-style training record (id, timestamp, rel_scan_filepath, positives,
+    non_negatives, position), rebuilt from its pickled attributes only."""
+
+    _FIELDS = ("id", "timestamp", "rel_scan_filepath", "positives", "non_negatives", "position")
+
+    def __init__(self, id: int = 0, timestamp: int = 0, rel_scan_filepath: str = "",
+                 positives=None, non_negatives=None, position=None):
+        self.id, self.timestamp, self.rel_scan_filepath = id, timestamp, rel_scan_filepath
+        self.positives = np.asarray(positives if positives is not None else [], dtype=np.int64)
+        self.non_negatives = np.asarray(non_negatives if non_negatives is not None else [],
+                                        dtype=np.int64)
+        self.position = np.asarray(position if position is not None else [0.0, 0.0])
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        if not isinstance(state, dict):
+            raise pickle.UnpicklingError("TrainingTuple: expected an attribute dict")
+        self.__init__(**{k: state.get(k) for k in self._FIELDS if k in state})
 
 
 def _csr(lists: Sequence[np.ndarray]):
@@ -182,7 +202,7 @@ def export_minkloc_pickle(ts: TrainingSet, path: PathLike) -> None:
 def import_training_pickle(path: PathLike) -> TrainingSet:
     """Read a PointNetVLAD dict-of-dicts or MinkLoc-style TrainingTuple pickle (restricted)."""
     path = Path(path)
-    obj = safe_load(path, allow_numpy=True, allow_training_tuples=True)
+    obj = safe_load(path, allow_numpy=True, records={"TrainingTuple": TrainingTuple})
     if not isinstance(obj, dict) or not obj:
         raise ValueError(f"{path}: expected a non-empty dict index -> record")
     keys = sorted(obj)

@@ -11,7 +11,7 @@ from typing import Dict, Optional, Union
 
 import numpy as np
 
-from ..pnv.areas import Area
+from ..pnv.areas import Area, area_to_json
 from ..pnv.layout import PathLike
 from ...atomic import atomic_write_bytes
 from ..checksums import drop_damaged, record_digests
@@ -62,24 +62,6 @@ def synth_area(cfg: SynthConfig, folder: str = "synth") -> Area:
     return Area(name=folder, folder=folder, test_runs=None, test_dir=TEST_DIR, test_csv=TEST_CSV,
                 train_dir=TRAIN_DIR, train_csv=TRAIN_CSV, test_centres=tuple(centres),
                 test_half_size=0.5 * pitch + 1.0)
-
-
-def area_to_json(area: Area) -> bytes:
-    return json.dumps(asdict(area), indent=1).encode()
-
-
-def load_area(path: PathLike) -> Area:
-    """An Area from its JSON file (as written next to a generated town)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: area file not found")
-    try:
-        d = json.loads(path.read_text())
-        d["test_runs"] = tuple(d["test_runs"]) if d.get("test_runs") else None
-        d["test_centres"] = tuple(tuple(c) for c in d.get("test_centres", ()))
-        return Area(**d)
-    except (ValueError, TypeError, KeyError) as e:
-        raise ValueError(f"{path}: not an area definition ({e})") from None
 
 
 def _sensor(cfg: SynthConfig):
@@ -161,7 +143,3 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
 def _const(points: np.ndarray):
     return lambda: points
 
-
-def find_area(root: PathLike, folder: str = "synth") -> Optional[Area]:
-    path = Path(root) / folder / "area.json"
-    return load_area(path) if path.is_file() else None
