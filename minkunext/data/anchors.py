@@ -14,7 +14,7 @@ import numpy as np
 
 from ..atomic import atomic_write_bytes
 from .pnv.layout import PathLike
-from .preprocess import pack_cells
+from ..keys import cell_keys
 from .readers import read_points
 
 ANCHORS_NAME = "anchors.json"
@@ -26,7 +26,7 @@ def thin(points: np.ndarray, voxel: float = 0.1) -> np.ndarray:
     pts = np.asarray(points)
     if not len(pts) or not voxel:
         return pts
-    _, first = np.unique(pack_cells(np.floor(pts[:, :3] / voxel).astype(np.int64)),
+    _, first = np.unique(cell_keys(np.floor(pts[:, :3] / voxel).astype(np.int64)),
                          return_index=True)
     return pts[np.sort(first)]
 

@@ -104,8 +104,9 @@ def yaw_matrix(yaw: float, tx: float = 0.0, ty: float = 0.0) -> np.ndarray:
 def _structure(xyz: np.ndarray, cell: float) -> np.ndarray:
     """XY of the points standing above the ground (the ground carries no heading), one a
     ``cell / 2`` voxel."""
-    from ..data.preprocess import ground_mask, pack_cells
-    _, first = np.unique(pack_cells(np.floor(xyz / (cell / 2)).astype(np.int64)), return_index=True)
+    from ..data.preprocess import ground_mask
+    from ..keys import cell_keys
+    _, first = np.unique(cell_keys(np.floor(xyz / (cell / 2)).astype(np.int64)), return_index=True)
     xyz = xyz[first]
     try:
         keep = ~ground_mask(xyz)
