@@ -144,3 +144,24 @@ def test_pooling_is_bitwise_repeatable_on_cuda(rng):
         assert torch.equal(gem(x.replace(x.feats.abs())), first[1])
     assert torch.allclose(first[0].cpu(), _per_item_mean(SparseTensor(x.coords.cpu(), x.feats.cpu())),
                           rtol=1e-5, atol=1e-4)
+
+
+def test_broadcast_to_cells_and_eca_gradients(rng):
+    """Per-item rows broadcast back to the cells (ECA's scale): values equal a gather, gradients
+    equal the per-item sums bit for bit, interleaved or not."""
+    from minkunext.models import ECALayer
+    from minkunext.sparse.nn import broadcast_to_cells
+    x = random_cells(rng, (700, 0, 900), extent=9, dtype=torch.float32, channels=4)
+    for t in (x, _interleaved(x, seed=2)):
+        w = torch.randn(3, 4, generator=torch.Generator().manual_seed(0), requires_grad=True)
+        out = broadcast_to_cells(t, w)
+        assert torch.equal(out, w[t.coords[:, 0]])
+        g = t.feats * 10
+        out.backward(g)
+        want = torch.stack([g[t.coords[:, 0] == i].sum(0) for i in range(3)])
+        assert torch.equal(w.grad, want)
+    eca = ECALayer(4)
+    y = eca(x)
+    pooled = global_avg_pool(x)
+    scale = torch.sigmoid(eca.conv(pooled.unsqueeze(1)).squeeze(1))
+    assert torch.allclose(y.feats, x.feats * scale[x.coords[:, 0]], rtol=1e-6, atol=1e-7)

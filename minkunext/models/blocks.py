@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from ..sparse import GELU, BatchNorm, Conv3d, LayerNorm, ReLU, SparseTensor, global_avg_pool
+from ..sparse.nn import broadcast_to_cells
 
 ACTIVATIONS = {"relu": ReLU, "gelu": GELU}
 NORMS = {"batch": BatchNorm, "layer": LayerNorm}
@@ -126,7 +127,7 @@ class ECALayer(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         w = torch.sigmoid(self.conv(global_avg_pool(x).unsqueeze(1)).squeeze(1))  # [B, C]
-        return x.replace(x.feats * w[x.coords[:, 0]])
+        return x.replace(x.feats * broadcast_to_cells(x, w))
 
 
 class ECABasicBlock(BasicBlock):

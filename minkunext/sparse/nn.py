@@ -7,7 +7,7 @@ sums and concatenations stay in the low precision; pooling returns fp32.
 """
 from __future__ import annotations
 
-from typing import List
+from typing import List, Optional
 
 import torch
 from torch import nn
@@ -74,17 +74,34 @@ def batch_counts(x: SparseTensor) -> torch.Tensor:
     return torch.bincount(x.coords[:, 0], minlength=x.batch_size)[: x.batch_size]
 
 
-def batch_segments(x: SparseTensor, feats: torch.Tensor) -> List[torch.Tensor]:
-    """``feats`` (rows of ``x``'s cells) split into one contiguous block per batch item.
-
-    Rows already grouped by batch item (collate's and every derived set's order) are split as they
-    are; otherwise a stable sort by batch index groups them first, keeping each item's row order.
-    Reductions over these blocks are deterministic on every device, unlike a scatter-add.
-    """
+def _batch_order(x: SparseTensor) -> Optional[torch.Tensor]:
+    """None when the cells are grouped by batch item (collate's and every derived set's order),
+    else the stable sort by batch index that groups them (each item's rows keep their order)."""
     b = x.coords[:, 0]
     if b.numel() > 1 and not bool((b[1:] >= b[:-1]).all()):
-        feats = feats.index_select(0, torch.argsort(b, stable=True))
+        return torch.argsort(b, stable=True)
+    return None
+
+
+def batch_segments(x: SparseTensor, feats: torch.Tensor) -> List[torch.Tensor]:
+    """``feats`` (rows of ``x``'s cells) split into one contiguous block per batch item.
+    Reductions over these blocks are deterministic on every device, unlike a scatter-add."""
+    order = _batch_order(x)
+    if order is not None:
+        feats = feats.index_select(0, order)
     return list(torch.split(feats, batch_counts(x).tolist()))
+
+
+def broadcast_to_cells(x: SparseTensor, per_item: torch.Tensor) -> torch.Tensor:
+    """Row ``b`` of ``per_item`` [batch_size, C] for every cell of batch item ``b`` -> [N, C].
+    Its gradient is one sum per item (deterministic; a gather's backward scatter-adds)."""
+    counts = batch_counts(x).tolist()
+    rows = [per_item[i].expand(n, -1) for i, n in enumerate(counts)]
+    out = torch.cat(rows) if rows else per_item.new_zeros(0, per_item.shape[1])
+    order = _batch_order(x)
+    if order is not None:  # back to the cells' order: a permutation, no two rows collide
+        out = out.index_select(0, torch.argsort(order))
+    return out
 
 
 def global_avg_pool(x: SparseTensor) -> torch.Tensor:
