@@ -257,3 +257,20 @@ def test_missing_kiss_icp_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "kiss_icp.config", None)
     with pytest.raises(ImportError, match=r"minkunext\[odometry\]"):
         recording.Odometry()
+
+
+def test_damaged_recordings_are_clear_errors(tmp_path):
+    from minkunext.data.recording import read_recording
+    ts = _types(True)
+    bag = write_bag(tmp_path / "t.bag", "ros1",
+                    [(1.0 + i, _cloud(ts, 1.0 + i, _points(400, i), PADDED)) for i in range(4)])
+    data = bag.read_bytes()
+    bag.write_bytes(data[: len(data) // 2])  # the index at the end is gone
+    with pytest.raises(ValueError, match=r"t.bag: unreadable recording"):
+        read_recording(bag, "/points")
+    from rosbags.rosbag1 import Writer  # a message whose bytes are not a PointCloud2
+    with Writer(tmp_path / "g.bag") as w:
+        conn = w.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        w.write(conn, 10**9, b"\x01\x02\x03")
+    with pytest.raises(ValueError, match=r"g.bag: topic '/points': unreadable message"):
+        read_recording(tmp_path / "g.bag", "/points")

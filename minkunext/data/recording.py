@@ -126,13 +126,27 @@ def pointcloud2_to_array(msg, topic: str = "PointCloud2") -> np.ndarray:
     return pts[np.isfinite(pts[:, :3]).all(axis=1)]
 
 
+def _messages(reader, conns, path: PathLike, topic: str):
+    """(connection, bag time ns, message) of ``conns``; a corrupt record is a ValueError."""
+    it = reader.messages(connections=conns)
+    while True:
+        try:
+            conn, t, raw = next(it)
+            msg = reader.deserialize(raw, conn.msgtype)
+        except StopIteration:
+            return
+        except Exception as e:  # noqa: BLE001 - rosbags raises its own error types
+            raise ValueError(f"{path}: topic {topic!r}: unreadable message "
+                             f"({type(e).__name__}: {e})") from None
+        yield conn, t, msg
+
+
 def iter_scans(path: PathLike, topic: str) -> Iterator[Tuple[float, np.ndarray]]:
     """(time in seconds, points [N, 3|4]) of every PointCloud2 message on ``topic``, in bag order."""
     reader = _open(path)
     try:
         conns = _connections(reader, path, topic, (POINTCLOUD2,))
-        for conn, t, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for _, t, msg in _messages(reader, conns, path, topic):
             yield _stamp(msg, t), pointcloud2_to_array(msg, f"{path}: topic {topic!r}")
     finally:
         reader.close()
@@ -156,8 +170,7 @@ def read_pose_topic(path: PathLike, topic: str) -> Tuple[np.ndarray, np.ndarray]
     times, poses = [], []
     try:
         conns = _connections(reader, path, topic, POSE_TYPES)
-        for conn, t, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for conn, t, msg in _messages(reader, conns, path, topic):
             if conn.msgtype.endswith("TransformStamped"):
                 pos, rot = msg.transform.translation, msg.transform.rotation
             else:
