@@ -168,8 +168,8 @@ def authors_to_ours(sd: Mapping[str, torch.Tensor], model: nn.Module) -> Dict[st
 _AUTHORS = AuthorsCheckpoint(infer_minkunext_config, authors_to_ours)
 
 
-# ---------------------------------------------------------------------------------------------
-# # MinkUNeXt and the paper's ablation path (Oxford AR@1 from the paper where it is reported).
+# ---- registry entries: MinkUNeXt and the paper's ablation path ------------------------------
+# (the paper's Oxford AR@1 where it reports one; every entry reads the authors' checkpoints)
 _FINAL = dict(planes=(32, 64, 128, 256, 192, 192, 128, 128), layers=(1,) * 8, num_skips=3,
               stem_kernel=5, stem_stride=1, block="minknext",
               block_options=dict(first_kernel=1, expansion=4, norm="layer", activation="gelu"))
