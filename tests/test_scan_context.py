@@ -111,3 +111,25 @@ def test_bad_input():
         scan_context_matrix(np.zeros((0, 3)))
     assert not any(p.requires_grad for p in create_model("scan_context").parameters())
     assert torch.is_tensor(create_model("scan_context").anchor)
+
+
+def test_evaluate_area_uses_the_re_rank_hook(tmp_path):
+    """Two runs of the same 8 places, the second turned by 100+ degrees: the hook finds them all;
+    L2 on the flat descriptor (no hook) does not."""
+    from minkunext.data.pnv.areas import Area
+    from minkunext.data.pnv.layout import Locations, write_locations, write_submap
+    from minkunext.evaluation.benchmark import evaluate_area
+    clouds = street_batch(8, 1024, seed=11)
+    area = Area(name="t", folder="t", test_runs=None, test_dir="sub", test_csv="loc.csv",
+                all_queries=True, points_per_submap=1024)
+    for r, run in enumerate(("run_a", "run_b")):
+        stamps = [str(i) for i in range(8)]
+        for i, c in enumerate(clouds):
+            write_submap(tmp_path / "t" / run / "sub" / f"{i}.bin",
+                         rotate_z(c, 100.0 + 30 * i) if r else c)
+        write_locations(tmp_path / "t" / run / "loc.csv",
+                        Locations(stamps, np.arange(8) * 100.0, np.zeros(8)))
+    model = create_model("scan_context")
+    assert evaluate_area(model, tmp_path, area, progress=False)["ar@1"] == 100.0
+    model.retrieval_search = None  # what evaluate_area would do without the hook
+    assert evaluate_area(model, tmp_path, area, progress=False)["ar@1"] < 100.0
