@@ -40,12 +40,14 @@ def kitti00_truth(data: Path, frames) -> dict:
 
 
 def timed(query, target, options, repeat):
-    times, r = [], None
+    """(result, median wall s, median CPU s of this process) of ``repeat`` registrations."""
+    wall, cpu, r = [], [], None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = register(query, target, options=options)
-        times.append(time.perf_counter() - t0)
-    return r, float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return r, (float(np.median(wall)), float(np.median(cpu)))
 
 
 def main() -> None:
@@ -62,11 +64,11 @@ def main() -> None:
     opts = RefineOptions(num_threads=args.threads)
     print(machine_line(), f"small-gicp threads {args.threads}")
     print(f"{'pair':34s} {'dist m':>7s} {'t err m':>8s} {'r err deg':>9s} {'fitness':>7s} "
-          f"{'rmse m':>6s} {'s':>5s}")
+          f"{'rmse m':>6s} {'wall s':>6s} {'cpu s':>5s}")
 
     def row(name, dist, terr, rerr, r, sec):
         print(f"{name:34s} {dist:7.2f} {terr:8.3f} {rerr:9.3f} {r.fitness:7.3f} {r.rmse:6.3f} "
-              f"{sec:5.2f}")
+              f"{sec[0]:6.2f} {sec[1]:5.2f}")
 
     d = data / "velodyne_pair"
     a = read_points(d / "fastgicp_251370668.pcd")

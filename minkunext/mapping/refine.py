@@ -123,14 +123,41 @@ def _bev(xy: np.ndarray, size: int, cell: float) -> np.ndarray:
     return np.log1p(grid.reshape(size, size).astype(np.float64))
 
 
-def yaw_sweep(query: np.ndarray, target: np.ndarray, options: RefineOptions = RefineOptions()
+class _Cloud:
+    """A checked cloud with what the sweep and the GICP passes derive from it, each made once
+    (a query tried against several candidates is prepared once)."""
+
+    def __init__(self, points, name: str, options: RefineOptions):
+        self.xyz, self.options, self._made = _checked(points, name), options, {}
+
+    @classmethod
+    def of(cls, points, name: str, options: RefineOptions) -> "_Cloud":
+        return points if isinstance(points, cls) else cls(points, name, options)
+
+    def structure(self) -> np.ndarray:
+        if "xy" not in self._made:
+            self._made["xy"] = _structure(self.xyz, self.options.cell)
+        return self._made["xy"]
+
+    def gicp(self, voxel: float):
+        """(small-gicp cloud, its KdTree, its points [M, 3], a scipy KD-tree of them)."""
+        if voxel not in self._made:
+            from scipy.spatial import cKDTree
+            pc, tree = _small_gicp().preprocess_points(self.xyz, voxel,
+                                                       num_threads=self.options.num_threads)
+            pts = np.asarray(pc.points())[:, :3]
+            self._made[voxel] = (pc, tree, pts, cKDTree(pts))
+        return self._made[voxel]
+
+
+def yaw_sweep(query, target, options: RefineOptions = RefineOptions()
               ) -> List[Tuple[float, float, float, float]]:
     """Coarse hypotheses (score, yaw, tx, ty), best first, one per heading: the query's
     bird's-eye occupancy rotated by each of ``num_yaws`` headings and cross-correlated with the
     target's over XY shifts up to ``max_offset``."""
     o = options
-    q = _structure(_checked(query, "query"), o.cell)
-    t = _structure(_checked(target, "target"), o.cell)
+    q = _Cloud.of(query, "query", o).structure()
+    t = _Cloud.of(target, "target", o).structure()
     q = q[np.linalg.norm(q, axis=1) <= o.radius]
     t = t[np.linalg.norm(t, axis=1) <= o.radius + o.max_offset]
     # circular correlation without wrap-around for shifts up to max_offset
@@ -169,10 +196,9 @@ def register(query, target, init: Optional[np.ndarray] = None,
     coarse GICP pass; the best of those goes through the fine pass (``pose`` equals ``transform``
     here)."""
     sg = _small_gicp()
-    from scipy.spatial import cKDTree
     t0 = time.perf_counter()
     o = options
-    q, t = _checked(query, "query"), _checked(target, "target")
+    q, t = _Cloud.of(query, "query", o), _Cloud.of(target, "target", o)
     if init is not None:
         init = np.asarray(init, dtype=np.float64)
         if init.shape != (4, 4) or not np.isfinite(init).all():
@@ -180,25 +206,24 @@ def register(query, target, init: Optional[np.ndarray] = None,
         starts = [(init, float(np.arctan2(init[1, 0], init[0, 0])))]
     else:
         starts = [(yaw_matrix(y, tx, ty), y) for _, y, tx, ty in yaw_sweep(q, t, o)[:o.yaw_tries]]
-    tc, tc_tree = sg.preprocess_points(t, o.coarse_voxel, num_threads=o.num_threads)
-    qc, _ = sg.preprocess_points(q, o.coarse_voxel, num_threads=o.num_threads)
-    coarse_check = cKDTree(tc.points()[:, :3])
+    tc, tc_tree, _, tc_check = t.gicp(o.coarse_voxel)
+    qc, _, qc_pts, _ = q.gicp(o.coarse_voxel)
     ranked = []  # every start through the coarse pass, scored at the coarse inlier distance
     for start, yaw in starts:
         r = sg.align(tc, qc, tc_tree, init_T_target_source=start, registration_type="GICP",
                      max_correspondence_distance=o.coarse_distance, num_threads=o.num_threads,
                      max_iterations=o.max_iterations)
         T = np.array(r.T_target_source)
-        fit, _ = _fitness(coarse_check, qc.points()[:, :3], T, o.coarse_voxel)
+        fit, _ = _fitness(tc_check, qc_pts, T, o.coarse_voxel)
         ranked.append((fit, T, yaw))
     _, T, yaw = max(ranked, key=lambda x: x[0])
-    tf, tf_tree = sg.preprocess_points(t, o.fine_voxel, num_threads=o.num_threads)
-    qf, _ = sg.preprocess_points(q, o.fine_voxel, num_threads=o.num_threads)
+    tf, tf_tree, _, tf_check = t.gicp(o.fine_voxel)
+    qf, _, qf_pts, _ = q.gicp(o.fine_voxel)
     r = sg.align(tf, qf, tf_tree, init_T_target_source=T, registration_type="GICP",
                  max_correspondence_distance=o.fine_distance, num_threads=o.num_threads,
                  max_iterations=o.max_iterations)
     T = np.array(r.T_target_source)
-    fit, rmse = _fitness(cKDTree(tf.points()[:, :3]), qf.points()[:, :3], T, o.inlier_distance)
+    fit, rmse = _fitness(tf_check, qf_pts, T, o.inlier_distance)
     best = Refinement(T, T, fit, rmse, yaw_init=yaw, ok=fit >= o.min_fitness)
     best.seconds = time.perf_counter() - t0
     best.tried = [(0, best.fitness)]
@@ -214,7 +239,9 @@ def refine_pose(query, candidates: Sequence, options: RefineOptions = RefineOpti
     loaded (FileNotFoundError / ValueError) is skipped with a warning."""
     if not len(candidates):
         raise ValueError("candidates: no candidate match to register against")
+    _small_gicp()
     t0 = time.perf_counter()
+    query = _Cloud.of(query, "query", options)
     tried, best, unloaded = [], None, []
     for k, item in enumerate(candidates):
         if callable(item):
@@ -230,9 +257,7 @@ def refine_pose(query, candidates: Sequence, options: RefineOptions = RefineOpti
             raise ValueError(f"candidate {k}: expected a finite 4x4 pose, got shape {pose.shape}")
         try:
             r = register(query, points, options=options)
-        except ValueError as e:
-            if "query" in str(e):
-                raise
+        except ValueError as e:  # the candidate's cloud (the query was checked above)
             log.warning("candidate %d: %s", k, e)
             tried.append((k, 0.0))
             continue
