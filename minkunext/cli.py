@@ -449,6 +449,11 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _device_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default=None,
+                   help="cpu, cuda or cuda:N (default: cuda when available, else cpu)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     # choice lists from the registries (benchmark areas, training protocols and presets, towns)
     from .data.pnv import AREAS, PROTOCOLS
@@ -472,8 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model name (default minkunext)")
     p.add_argument("--batch-size", type=positive_int, default=16)
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
-                   "available, else cpu)")
+    _device_argument(p)
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps, list them")
     p.add_argument("--out", help="folder for results.md, results.json, recall.png")
     p.add_argument("--bootstrap", type=positive_int, default=1000, metavar="N",
@@ -556,8 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint")
     p.add_argument("--model", default=None)
     p.add_argument("--batch-size", type=positive_int, default=16)
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
-                   "available, else cpu)")
+    _device_argument(p)
     p.set_defaults(func=_cmd_embed)
     p = sub.add_parser("demo", help="the main job: synthetic town -> train -> recall table")
     p.add_argument("--out", default="minkunext-demo")
@@ -594,8 +597,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="authors' .pth or a minkunext checkpoint")
     p.add_argument("--model", default=None, help="registered model (e.g. scan_context)")
     p.add_argument("--batch-size", type=positive_int, default=16)
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
-                   "available, else cpu)")
+    _device_argument(p)
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable submaps / scans")
     p.set_defaults(func=_cmd_index)
     p = sub.add_parser("localize", help="top-k map matches of query scans (table, --json)")
@@ -612,8 +614,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=".bin layout of raw scans where it cannot be told from the file")
     p.add_argument("--checkpoint", help="default: the map's checkpoint")
     p.add_argument("--model", default=None, help="default: the map's model")
-    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when "
-                   "available, else cpu)")
+    _device_argument(p)
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable query files")
     p.set_defaults(func=_cmd_localize)
     return ap
