@@ -459,7 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     from .data.pnv import AREAS, PROTOCOLS
     from .data.synth.generate import PRESETS as SYNTH_PRESETS
     from .training.config import PRESETS as TRAIN_PRESETS
-    ap = argparse.ArgumentParser(prog="minkunext", description=__doc__)
+    from .cli_checks import OneLineParser
+    ap = OneLineParser(prog="minkunext", description=__doc__)  # parse errors: one line
     ap.add_argument("--debug", action="store_true",
                     help="show the traceback of an error (also MINKUNEXT_DEBUG=1)")
     sub = ap.add_subparsers(dest="command", required=True)

@@ -176,3 +176,10 @@ def name_items(message: str, label: str, names: Sequence) -> str:
     if not all(0 <= i < len(names) for i in idx):
         return message
     return ", ".join(str(names[i]) for i in idx) + message[m.end():]
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit code 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")

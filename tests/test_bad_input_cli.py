@@ -134,7 +134,8 @@ def test_meaningless_arguments_are_refused_at_parse_time(capsys, argv, flag):
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
-    assert f"argument {flag}: expected" in capsys.readouterr().err
+    line = _one_line(capsys.readouterr().err)  # no usage block: one line
+    assert f"argument {flag}: expected" in line and line.startswith(f"minkunext {argv[0]}: error")
 
 
 # ---- output paths before work, folder inputs --------------------------------------------------
