@@ -71,7 +71,10 @@ class SubmapFrame:
         if self.crop is not None:
             xyz = xyz[np.all(np.abs(xyz[:, :2]) <= self.crop, axis=1)]
             if len(xyz) == 0:
-                raise ValueError(f"points: none within the crop of {self.crop} m")
+                c = np.round(np.median(pts[:, :2], axis=0), 1).tolist()
+                raise ValueError(f"points: none within the crop of {self.crop} m around the "
+                                 f"origin (the cloud lies around x, y = {c}: the frame's origin "
+                                 "is the sensor / place; centre the cloud or use crop=None)")
         if self.remove_ground:
             xyz = xyz[~ground_mask(xyz, self.ground_band, self.seed)]
         s = self.metres_per_unit
