@@ -5,8 +5,8 @@ decoded by field name (any padding, point step, row step, endianness), poses com
 when the recording has none, so that a map can still be built."""
 from __future__ import annotations
 
+import io
 import logging
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, List, Optional, Sequence, Tuple
@@ -126,9 +126,11 @@ def pointcloud2_to_array(msg, topic: str = "PointCloud2") -> np.ndarray:
     return pts[np.isfinite(pts[:, :3]).all(axis=1)]
 
 
-def _messages(reader, conns, path: PathLike, topic: str):
-    """(connection, bag time ns, message) of ``conns``; a corrupt record is a ValueError."""
-    it = reader.messages(connections=conns)
+def _messages(reader, conns, path: PathLike, topic: str, start: Optional[int] = None,
+              stop: Optional[int] = None):
+    """(connection, bag time ns, message) of ``conns`` (bag times in [start, stop) when given);
+    a corrupt record is a ValueError."""
+    it = reader.messages(connections=conns, start=start, stop=stop)
     while True:
         try:
             conn, t, raw = next(it)
@@ -139,6 +141,47 @@ def _messages(reader, conns, path: PathLike, topic: str):
             raise ValueError(f"{path}: topic {topic!r}: unreadable message "
                              f"({type(e).__name__}: {e})") from None
         yield conn, t, msg
+
+
+class ScanReader:
+    """Random access to the PointCloud2 scans of one topic by bag time, over one open reader
+    (a context manager): the submap builder reads each scan when its window reaches it, so a
+    recording is neither held in memory nor copied to disk."""
+
+    def __init__(self, path: PathLike, topic: str):
+        self.path, self.topic = path, topic
+        self.reader = _open(path)
+        try:
+            self.conns = _connections(self.reader, path, topic, (POINTCLOUD2,))
+        except BaseException:
+            self.reader.close()
+            raise
+
+    def __enter__(self) -> "ScanReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.reader.close()
+
+    def messages(self, start: Optional[int] = None, stop: Optional[int] = None):
+        """(bag time ns, message) in bag order."""
+        for _, t, msg in _messages(self.reader, self.conns, self.path, self.topic, start, stop):
+            yield t, msg
+
+    def points(self, msg) -> np.ndarray:
+        return pointcloud2_to_array(msg, f"{self.path}: topic {self.topic!r}")
+
+    def scan(self, bag_ns: int, k: int = 0) -> np.ndarray:
+        """Points of the ``k``-th message recorded at bag time ``bag_ns``."""
+        gen = self.messages(bag_ns, bag_ns + 1)
+        try:
+            for j, (_, msg) in enumerate(gen):
+                if j == k:
+                    return self.points(msg)
+        finally:
+            gen.close()
+        raise ValueError(f"{self.path}: topic {self.topic!r}: no message {k} at bag time "
+                         f"{bag_ns} ns")
 
 
 def iter_scans(path: PathLike, topic: str) -> Iterator[Tuple[float, np.ndarray]]:
@@ -262,11 +305,15 @@ def read_recording(path: PathLike, topic: str, pose_topic: Optional[str] = None,
     """Scans (in memory) and, with ``pose_topic``, their interpolated poses; scans outside the
     pose topic's time range are dropped. For long recordings use :func:`recording_to_submaps`."""
     times, scans = [], []
-    for t, pts in iter_scans(path, topic):
-        times.append(t)
-        scans.append(pts)
-        if max_scans is not None and len(scans) >= max_scans:
-            break
+    gen = iter_scans(path, topic)
+    try:
+        for t, pts in gen:
+            times.append(t)
+            scans.append(pts)
+            if max_scans is not None and len(scans) >= max_scans:
+                break
+    finally:
+        gen.close()
     if not scans:
         raise ValueError(f"{path}: topic {topic!r} has no messages")
     times = np.asarray(times)
@@ -280,57 +327,49 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
                          pose_topic: Optional[str] = None,
                          options: SubmapOptions = SubmapOptions(),
                          sensor_to_body: Optional[np.ndarray] = None,
-                         max_range: float = 100.0, max_gap: float = 0.5,
-                         spill_dir: Optional[PathLike] = None, progress: bool = True,
+                         max_range: float = 100.0, max_gap: float = 0.5, progress: bool = True,
                          anchors: bool = True, anchor_voxel: float = 0.1,
                          **build_options) -> Locations:
     """Benchmark-style submaps of a recording (see :func:`build_submaps`). Poses come from
     ``pose_topic`` (``sensor_to_body`` maps the LiDAR into the pose's frame) or, without one,
-    from KISS-ICP odometry. Scans are spilled to ``.npy`` files one at a time (a temporary folder
-    unless ``spill_dir``), so the recording never has to fit in memory. With ``anchors`` the scan
-    each submap is named after is kept (thinned to ``anchor_voxel``) with its world pose, for
-    6-DoF refinement (:mod:`minkunext.data.anchors`). ``build_options`` go to
-    :func:`build_submaps` (``csv_name``, ``subdir``, ``skip_bad``, ``rebuild``)."""
-    tmp = None
-    if spill_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="minkunext-bag-")
-        spill = Path(tmp.name)
-    else:
-        spill = Path(spill_dir)
-        spill.mkdir(parents=True, exist_ok=True)
-    try:
+    from KISS-ICP odometry. One pass reads the scan times (and runs the odometry); the builder
+    then reads each scan by its bag time (:class:`ScanReader`), so the recording is neither held
+    in memory nor copied. With ``anchors`` the scan each submap is named after is kept (thinned
+    to ``anchor_voxel``) with its world pose, for 6-DoF refinement
+    (:mod:`minkunext.data.anchors`). ``build_options`` go to :func:`build_submaps`
+    (``csv_name``, ``subdir``, ``skip_bad``, ``rebuild``)."""
+    from functools import partial
+    with ScanReader(path, topic) as sr:
         odo = Odometry(max_range=max_range) if pose_topic is None else None
-        times, files, poses = [], [], []
-        for i, (t, pts) in enumerate(iter_scans(path, topic)):
-            f = spill / f"{i:07d}.npy"
-            np.save(f, pts.astype(np.float32))
-            times.append(t)
-            files.append(f)
+        times, keys, poses, seen = [], [], [], {}
+        for t_ns, msg in sr.messages():
+            k = seen.get(t_ns, 0)
+            seen[t_ns] = k + 1
+            times.append(_stamp(msg, t_ns))
+            keys.append((t_ns, k))
             if odo is not None:
-                poses.append(odo(pts))
-        if not files:
+                poses.append(odo(sr.points(msg)))
+        if not keys:
             raise ValueError(f"{path}: topic {topic!r} has no messages")
         if odo is None:
             poses, ok = _posed(path, times, pose_topic, max_gap)
-            files = [f for f, k in zip(files, ok) if k]
+            keys = [x for x, keep in zip(keys, ok) if keep]
             times = list(np.asarray(times)[ok])
             poses = poses[ok]
         stamps = [f"{int(round(t * 1e6)):d}" for t in times]  # microseconds, as the benchmark
+        sources = [partial(sr.scan, t, k) for t, k in keys]
         calib = sensor_to_body if odo is None else None
-        loc = build_submaps(files, np.asarray(poses), out_root, run_dir, timestamps=stamps,
+        loc = build_submaps(sources, np.asarray(poses), out_root, run_dir, timestamps=stamps,
                             options=options, progress=progress, sensor_to_world=calib,
                             **build_options)
         if anchors:
-            _keep_anchors(Path(out_root) / run_dir, loc, stamps, files,
+            _keep_anchors(Path(out_root) / run_dir, loc, stamps, sources,
                           np.asarray(poses) @ (np.eye(4) if calib is None else calib),
                           anchor_voxel)
         return loc
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
 
 
-def _keep_anchors(run: Path, loc: Locations, stamps: Sequence[str], files: Sequence[Path],
+def _keep_anchors(run: Path, loc: Locations, stamps: Sequence[str], sources: Sequence,
                   world: np.ndarray, voxel: float) -> None:
     from ..atomic import atomic_write_bytes
     from .anchors import ANCHOR_SCANS, thin, write_anchors
@@ -339,10 +378,8 @@ def _keep_anchors(run: Path, loc: Locations, stamps: Sequence[str], files: Seque
     out = []
     for i in keep:
         target = run / ANCHOR_SCANS / f"{stamps[i]}.npy"
-        if not target.is_file():
-            import io
-            buf = io.BytesIO()
-            np.save(buf, thin(np.load(files[i]), voxel).astype(np.float32))
-            atomic_write_bytes(target, buf.getvalue())
+        buf = io.BytesIO()
+        np.save(buf, thin(sources[i](), voxel).astype(np.float32))
+        atomic_write_bytes(target, buf.getvalue())
         out.append(target)
     write_anchors(run, [stamps[i] for i in keep], out, world[keep])
