@@ -277,7 +277,7 @@ def test_damaged_recordings_are_clear_errors(tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["ros1", "mcap", "sqlite3"])
-def test_scan_reader_random_access_by_bag_time(tmp_path, kind):
+def test_scan_reader_reads_scans_by_position(tmp_path, kind):
     from minkunext.data.recording import ScanReader
     ts = _types(kind == "ros1")
     pts = [_points(30 + i, i) for i in range(4)]
@@ -285,9 +285,7 @@ def test_scan_reader_random_access_by_bag_time(tmp_path, kind):
     clouds = [(t, _cloud(ts, t, p, PADDED)) for t, p in zip([1.0, 2.0, 2.0, 3.0], pts)]
     bag = write_bag(tmp_path / ("r.bag" if kind == "ros1" else "r"), kind, clouds)
     with ScanReader(bag, "/points") as sr:
-        np.testing.assert_array_equal(sr.scan(3 * 10**9), pts[3])
-        np.testing.assert_array_equal(sr.scan(2 * 10**9, 1), pts[2])
-        np.testing.assert_array_equal(sr.scan(2 * 10**9, 0), pts[1])
-        np.testing.assert_array_equal(sr.scan(10**9), pts[0])
-        with pytest.raises(ValueError, match="no message 2 at bag time 2000000000 ns"):
-            sr.scan(2 * 10**9, 2)
+        for i in (1, 2, 3, 0, 2, 2):  # forward, back to the start, and the same one twice
+            np.testing.assert_array_equal(sr.scan(i), pts[i])
+        with pytest.raises(ValueError, match="has no scan 4 \\(it has 4\\)"):
+            sr.scan(4)

@@ -126,27 +126,40 @@ def pointcloud2_to_array(msg, topic: str = "PointCloud2") -> np.ndarray:
     return pts[np.isfinite(pts[:, :3]).all(axis=1)]
 
 
-def _messages(reader, conns, path: PathLike, topic: str, start: Optional[int] = None,
-              stop: Optional[int] = None):
-    """(connection, bag time ns, message) of ``conns`` (bag times in [start, stop) when given);
-    a corrupt record is a ValueError."""
-    it = reader.messages(connections=conns, start=start, stop=stop)
+def _raw_messages(reader, conns, path: PathLike, topic: str):
+    """(connection, bag time ns, raw bytes) of ``conns`` in bag order; a corrupt record is a
+    ValueError naming the recording and topic."""
+    it = reader.messages(connections=conns)
     while True:
         try:
             conn, t, raw = next(it)
-            msg = reader.deserialize(raw, conn.msgtype)
         except StopIteration:
             return
         except Exception as e:  # noqa: BLE001 - rosbags raises its own error types
-            raise ValueError(f"{path}: topic {topic!r}: unreadable message "
+            raise ValueError(f"{path}: topic {topic!r}: unreadable record "
                              f"({type(e).__name__}: {e})") from None
-        yield conn, t, msg
+        yield conn, t, raw
+
+
+def _decode(reader, conn, raw, path: PathLike, topic: str):
+    try:
+        return reader.deserialize(raw, conn.msgtype)
+    except Exception as e:  # noqa: BLE001 - rosbags raises its own error types
+        raise ValueError(f"{path}: topic {topic!r}: unreadable message "
+                         f"({type(e).__name__}: {e})") from None
+
+
+def _messages(reader, conns, path: PathLike, topic: str):
+    """(connection, bag time ns, message) of ``conns`` in bag order."""
+    for conn, t, raw in _raw_messages(reader, conns, path, topic):
+        yield conn, t, _decode(reader, conn, raw, path, topic)
 
 
 class ScanReader:
-    """Random access to the PointCloud2 scans of one topic by bag time, over one open reader
-    (a context manager): the submap builder reads each scan when its window reaches it, so a
-    recording is neither held in memory nor copied to disk."""
+    """The PointCloud2 scans of one topic by their position in bag order, over one open reader
+    (a context manager). Reads stream forward (skipped messages are not decoded) and restart
+    only when asked for an earlier scan: the submap builder asks in increasing order, so a
+    recording is read once more, neither held in memory nor copied to disk."""
 
     def __init__(self, path: PathLike, topic: str):
         self.path, self.topic = path, topic
@@ -156,32 +169,37 @@ class ScanReader:
         except BaseException:
             self.reader.close()
             raise
+        self._it, self._pos = None, 0
 
     def __enter__(self) -> "ScanReader":
         return self
 
     def __exit__(self, *exc) -> None:
+        if self._it is not None:
+            self._it.close()
         self.reader.close()
 
-    def messages(self, start: Optional[int] = None, stop: Optional[int] = None):
-        """(bag time ns, message) in bag order."""
-        for _, t, msg in _messages(self.reader, self.conns, self.path, self.topic, start, stop):
+    def messages(self):
+        """(bag time ns, message) of every scan in bag order (a pass of its own)."""
+        for _, t, msg in _messages(self.reader, self.conns, self.path, self.topic):
             yield t, msg
 
     def points(self, msg) -> np.ndarray:
         return pointcloud2_to_array(msg, f"{self.path}: topic {self.topic!r}")
 
-    def scan(self, bag_ns: int, k: int = 0) -> np.ndarray:
-        """Points of the ``k``-th message recorded at bag time ``bag_ns``."""
-        gen = self.messages(bag_ns, bag_ns + 1)
-        try:
-            for j, (_, msg) in enumerate(gen):
-                if j == k:
-                    return self.points(msg)
-        finally:
-            gen.close()
-        raise ValueError(f"{self.path}: topic {self.topic!r}: no message {k} at bag time "
-                         f"{bag_ns} ns")
+    def scan(self, i: int) -> np.ndarray:
+        """Points of the ``i``-th scan of the topic in bag order."""
+        if self._it is None or i < self._pos:
+            if self._it is not None:
+                self._it.close()
+            self._it, self._pos = _raw_messages(self.reader, self.conns, self.path,
+                                                self.topic), 0
+        for conn, _, raw in self._it:
+            self._pos += 1
+            if self._pos - 1 == i:
+                return self.points(_decode(self.reader, conn, raw, self.path, self.topic))
+        raise ValueError(f"{self.path}: topic {self.topic!r} has no scan {i} "
+                         f"(it has {self._pos})")
 
 
 def iter_scans(path: PathLike, topic: str) -> Iterator[Tuple[float, np.ndarray]]:
@@ -341,12 +359,10 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
     from functools import partial
     with ScanReader(path, topic) as sr:
         odo = Odometry(max_range=max_range) if pose_topic is None else None
-        times, keys, poses, seen = [], [], [], {}
-        for t_ns, msg in sr.messages():
-            k = seen.get(t_ns, 0)
-            seen[t_ns] = k + 1
+        times, keys, poses = [], [], []
+        for i, (t_ns, msg) in enumerate(sr.messages()):
             times.append(_stamp(msg, t_ns))
-            keys.append((t_ns, k))
+            keys.append(i)
             if odo is not None:
                 poses.append(odo(sr.points(msg)))
         if not keys:
@@ -357,7 +373,7 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
             times = list(np.asarray(times)[ok])
             poses = poses[ok]
         stamps = [f"{int(round(t * 1e6)):d}" for t in times]  # microseconds, as the benchmark
-        sources = [partial(sr.scan, t, k) for t, k in keys]
+        sources = [partial(sr.scan, i) for i in keys]
         calib = sensor_to_body if odo is None else None
         loc = build_submaps(sources, np.asarray(poses), out_root, run_dir, timestamps=stamps,
                             options=options, progress=progress, sensor_to_world=calib,
