@@ -457,6 +457,7 @@ def _device_argument(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     # choice lists from the registries (benchmark areas, training protocols and presets, towns)
     from .data.pnv import AREAS, PROTOCOLS
+    from .data.readers import BIN_LAYOUTS
     from .data.synth.generate import PRESETS as SYNTH_PRESETS
     from .training.config import PRESETS as TRAIN_PRESETS
     from .cli_checks import OneLineParser
@@ -536,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the line of a KITTI pose file)")
     p.add_argument("--scale", default="crop", help="metres mapped to 1: 'crop' (the crop; "
                    "fixed cell size), 'max' (per submap, as the benchmark) or a number")
-    p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
+    p.add_argument("--format", choices=list(BIN_LAYOUTS),
                    help=".bin layout of the scans where it cannot be told from the file")
     p.add_argument("--rebuild", action="store_true",
                    help="rebuild submaps made with other options instead of refusing")
@@ -556,7 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --raw: crop half-size, metres")
     p.add_argument("--scale", default="crop", help="with --raw: metres mapped to 1: 'crop' "
                    "(the crop; fixed cell size), 'max' (per scan, as the benchmark) or a number")
-    p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
+    p.add_argument("--format", choices=list(BIN_LAYOUTS),
                    help=".bin layout of the scans where it cannot be told from the file")
     p.add_argument("--checkpoint")
     p.add_argument("--model", default=None)
@@ -611,7 +612,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the map's re-rank depth")
     p.add_argument("--json", help="also write the matches here")
     p.add_argument("--frame", help="submap frame, only for maps that record none")
-    p.add_argument("--format", choices=["kitti", "nuscenes", "benchmark"],
+    p.add_argument("--format", choices=list(BIN_LAYOUTS),
                    help=".bin layout of raw scans where it cannot be told from the file")
     p.add_argument("--checkpoint", help="default: the map's checkpoint")
     p.add_argument("--model", default=None, help="default: the map's model")
