@@ -289,3 +289,34 @@ def test_scan_reader_reads_scans_by_position(tmp_path, kind):
             np.testing.assert_array_equal(sr.scan(i), pts[i])
         with pytest.raises(ValueError, match="has no scan 4 \\(it has 4\\)"):
             sr.scan(4)
+
+
+REAL = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real absent")
+@pytest.mark.shared_data
+def test_real_kitti_scans_through_a_bag_and_odometry(tmp_path):
+    pytest.importorskip("kiss_icp")
+    import importlib.util
+    from minkunext.data.readers import read_points
+    from minkunext.data.recording import odometry_poses, read_recording
+    spec = importlib.util.spec_from_file_location(
+        "_bench_refine", __import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"
+        / "refine.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    ts = _types(False)
+    frames = range(6)
+    scans = [read_points(REAL / "kitti00" / f"{f:06d}.bin").astype(np.float32) for f in frames]
+    layout = ([("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7)], 16, False)
+    bag = write_bag(tmp_path / "kitti", "mcap",
+                    [(0.1 * f, _cloud(ts, 0.1 * f, s, layout)) for f, s in zip(frames, scans)])
+    rec = read_recording(bag, "/points")
+    for got, want in zip(rec.scans, scans):
+        np.testing.assert_array_equal(got, want.astype(np.float64))
+    est = odometry_poses(rec.scans)
+    gt = bench.kitti00_truth(REAL, frames)
+    rel = np.stack([np.linalg.inv(gt[0]) @ gt[f] for f in frames])
+    err = np.linalg.norm(est[:, :3, 3] - rel[:, :3, 3], axis=1)
+    assert np.linalg.norm(rel[-1, :3, 3]) > 3.0 and err.max() < 0.1, err  # measured 0.058 m over 3.6 m
