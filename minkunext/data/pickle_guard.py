@@ -21,15 +21,24 @@ class AllocationBudget:
         self.used = 0
         self.arrays = 0
 
-    def charge(self, nbytes: int, what: str) -> None:
+    def charge(self, nbytes: int, shape, dtype) -> None:
         self.used += int(nbytes)
         if self.used > self.limit:
-            raise ValueError(f"{what} would bring the arrays to {self.used} bytes, over the bound "
-                             f"of {self.limit} bytes for a {self.file_size}-byte pickle")
+            raise ValueError(f"an array of shape {tuple(shape)} and dtype {dtype} would bring the "
+                             f"arrays to {self.used} bytes, over the bound of {self.limit} bytes "
+                             f"for a {self.file_size}-byte pickle")
 
 
 def _count(shape: Any) -> int:
     """Element count of a pickled shape (Python ints: cannot overflow), else ValueError."""
+    if type(shape) is tuple:  # the common case, without generator overhead
+        n = 1
+        for d in shape:
+            if type(d) is not int or d < 0:
+                break
+            n *= d
+        else:
+            return n
     dims = tuple(shape) if isinstance(shape, (tuple, list)) else (shape,)
     if not all(isinstance(d, (int, np.integer)) and not isinstance(d, bool) and int(d) >= 0
                for d in dims):
@@ -41,15 +50,17 @@ class _GuardedArray(np.ndarray):
     """An array being unpickled: its state is checked against the budget before numpy sees it
     (numpy trusts the length of an object array's element list)."""
 
+    _budget: AllocationBudget  # set on the per-load subclass
+
     def __setstate__(self, state):
-        budget: AllocationBudget = self.__dict__["_budget"]
+        budget = self._budget
         if not isinstance(state, tuple) or len(state) not in (4, 5):
             raise ValueError("array state: expected (version, shape, dtype, fortran, data)")
         shape, dtype, _, data = state[-4:]
         if not isinstance(dtype, np.dtype):
             raise ValueError(f"array state: dtype {dtype!r} is not a numpy dtype")
         n = _count(shape)
-        budget.charge(n * dtype.itemsize, f"an array of shape {tuple(shape)} and dtype {dtype}")
+        budget.charge(n * dtype.itemsize, shape, dtype)
         if dtype.hasobject:
             if not isinstance(data, list) or len(data) != n:
                 raise ValueError(f"array state: an object array of {n} elements needs a list of "
@@ -61,23 +72,24 @@ class _GuardedArray(np.ndarray):
         super().__setstate__(state)
 
 
-def _new(budget: AllocationBudget, shape, dtype, *args) -> np.ndarray:
+def _new(cls: type, shape, dtype, *args) -> np.ndarray:
+    budget = cls._budget
     dt = np.dtype(float if dtype is None else dtype)
     n = _count(shape)
-    budget.charge(n * dt.itemsize, f"an array of shape {shape!r} and dtype {dt}")
-    arr = np.ndarray.__new__(_GuardedArray, shape, dt, *args)
-    arr.__dict__["_budget"] = budget
+    budget.charge(n * dt.itemsize, shape if isinstance(shape, (tuple, list)) else (shape,), dt)
     budget.arrays += 1
-    return arr
+    return np.ndarray.__new__(cls, shape, dt, *args)
 
 
 def guarded_constructors(budget: AllocationBudget) -> Dict[str, Callable]:
     """Replacements, by global name, for the numpy constructors an array pickle calls."""
+    cls = type("_GuardedArray", (_GuardedArray,), {"_budget": budget})
+
     def ndarray(shape, dtype=None, *args):
-        return _new(budget, shape, dtype, *args)
+        return _new(cls, shape, dtype, *args)
 
     def reconstruct(subtype, shape, dtype):
-        return _new(budget, shape, dtype)
+        return _new(cls, shape, dtype)
 
     return {"ndarray": ndarray, "_reconstruct": reconstruct}
 
