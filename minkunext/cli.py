@@ -147,10 +147,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     import torch
 
     from .data.pnv.tuples import area_training_tuples
-    from .data.synth.difficulty import difficulty_report
+    from .evaluation.difficulty import difficulty_report
     from .data.synth.generate import find_area, generate_town
     from .evaluation.benchmark import evaluate_area
-    from .evaluation.report import methods_markdown, write_methods
+    from .evaluation.report import write_methods
     from .models import create_model, load_pretrained
     from .training.config import config_to_dict, load_config
     from .training.trainer import Trainer
@@ -198,15 +198,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                         (f"{cfg.model} untrained (same size)", untrained),
                         ("Scan Context (training-free)", create_model("scan_context"))):
         r = evaluate_area(model, out, area, batch_size=16, progress=False)
-        methods[name] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n")}
+        methods[name] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
     methods["occupancy grid (training-free)"] = {
         "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
-        "recall_at_n": diff["occupancy_recall_at_n"]}
-    print(methods_markdown(methods, area.name))
+        "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
     files = write_methods(methods, out / "results", area.name, extra={
         "training": {"config": config_to_dict(cfg), "history": history,
                      "training_submaps": len(ts)},
         "town": want, "elapsed_s": time.perf_counter() - t_start})
+    print(files["markdown"].read_text())  # with 95 % intervals and paired differences
     print("wrote " + ", ".join(str(p) for p in files.values())
           + f" in {time.perf_counter() - t_start:.0f} s")
     return 0

@@ -6,7 +6,7 @@ pytest.importorskip("embreex")
 
 from minkunext.data.pnv import build_evaluation_sets, read_submap  # noqa: E402
 from minkunext.data.pnv.tuples import area_training_tuples  # noqa: E402
-from minkunext.data.synth.difficulty import difficulty_report, overlap_score  # noqa: E402
+from minkunext.evaluation.difficulty import difficulty_report, overlap_score  # noqa: E402
 from minkunext.data.pnv.areas import load_area  # noqa: E402
 from minkunext.data.synth.generate import generate_town  # noqa: E402
 from minkunext.data.synth.lidar import (Box, PushBroomLidar, RayCaster, SpinningLidar,  # noqa: E402
@@ -85,3 +85,67 @@ def test_pushbroom_town(tmp_path):
     db, _ = build_evaluation_sets(tmp_path, stats["area"])
     s = read_submap(tmp_path / db[0][0]["query"])
     assert s.shape == (4096, 3) and np.abs(s.mean(0)).max() < 1e-9
+
+
+def test_plan_counts_what_the_generator_writes(tiny):
+    from minkunext.data.synth.plan import plan_town
+    root, stats = tiny
+    plan = plan_town("tiny")
+    assert list(plan) == ["spinning"] and plan["spinning"]["runs"] == 3
+    planned = plan["spinning"]["test_submaps"]  # an upper bound: sparse submaps are skipped
+    assert planned >= stats["test_submaps"] >= 0.95 * planned
+
+
+def test_bench_preset_is_big_enough_to_tell_methods_apart():
+    from minkunext.data.synth.generate import PRESETS, run_sensor, synth_area
+    from minkunext.data.synth.plan import plan_town
+    cfg = PRESETS["bench"]
+    plan = plan_town("bench")
+    assert cfg.runs >= 8 and sorted(plan) == ["pushbroom", "spinning"]
+    same = plan["spinning"]  # the same-sensor protocol's evaluation and training sets
+    assert same["queries"] >= 600 and same["train_usable"] >= 2000
+    assert plan["pushbroom"]["train_usable"] >= 2000
+    # each sensor drives both directions (the test rectangles treat them differently)
+    for s in ("spinning", "pushbroom"):
+        assert {r % 2 for r in range(cfg.runs) if run_sensor(cfg, r) == s} == {0, 1}
+    extra = synth_area(cfg).extra
+    assert extra["sensor/run_00"] == "spinning" and extra["sensor/run_02"] == "pushbroom"
+    assert synth_area(cfg) == synth_area(cfg)  # deterministic for a seed
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mixed")
+    stats = generate_town(root, "tiny", progress=False, runs=4,
+                          sensors=("spinning", "spinning", "pushbroom", "pushbroom"))
+    return root, stats["area"]
+
+
+def test_cross_sensor_protocols_select_runs_by_sensor(mixed, tiny):
+    from minkunext.data.pnv.sensors import run_sensors, select_runs, sensor_protocol
+    root, area = mixed
+    assert run_sensors(load_area(root / "synth" / "area.json")) == {
+        "run_00": "spinning", "run_01": "spinning", "run_02": "pushbroom", "run_03": "pushbroom"}
+    runs_of = {"cross-sensor": ({"run_02", "run_03"}, ("run_00", "run_01")),
+               "cross-sensor-reverse": ({"run_00", "run_01"}, ("run_02", "run_03")),
+               "same-sensor": ({"run_00", "run_01"}, ("run_00", "run_01"))}
+    for protocol, (train_runs, test_runs) in runs_of.items():
+        ts, ev = sensor_protocol(root, area, protocol)
+        # (in the tiny town, odd runs drive inside the test rectangle: no training submaps)
+        assert len(ts) > 0 and {p.split("/")[1] for p in ts.paths} <= train_runs
+        assert ev.test_runs == test_runs
+        db, q = build_evaluation_sets(root, ev)  # the same evaluation code, fewer runs
+        assert len(db) == 2 and all(e["query"].split("/")[1] in test_runs for d in db
+                                    for e in d.values())
+    with pytest.raises(ValueError, match="protocol: unknown 'sideways'"):
+        sensor_protocol(root, area, "sideways")
+    troot, _ = tiny  # every run spinning: a push-broom protocol is refused by name
+    with pytest.raises(ValueError, match="area 'synth' has no runs of sensor 'pushbroom'"):
+        sensor_protocol(troot, load_area(troot / "synth" / "area.json"), "cross-sensor")
+    with pytest.raises(ValueError, match="area 'oxford' records no sensor per run"):
+        select_runs("oxford", ["2014-11-14-16-34-33"], "spinning")
+
+
+def test_unknown_sensor_of_a_run_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="sensor: unknown 'lidar9'"):
+        generate_town(tmp_path, "tiny", progress=False, sensors=("spinning", "lidar9"))

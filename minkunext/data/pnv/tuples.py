@@ -6,7 +6,7 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -15,6 +15,7 @@ from ...atomic import atomic_write_bytes
 from ..safe_pickle import dump, safe_load
 from .areas import Area, get_area
 from .layout import PathLike, in_test_region, list_runs, read_locations, submap_path
+from .sensors import select_runs
 
 PROTOCOLS = {"baseline": ("oxford",), "refined": ("oxford", "university", "residential")}
 # positives radius of every element of a protocol's training set (None: each area's own, 10 m)
@@ -100,10 +101,12 @@ class TrainingSet:
         return cls(list(paths), list(timestamps), np.asarray(positions, np.float64), pi, px, ni, nx)
 
 
-def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius=None) -> TrainingSet:
-    """Tuples of one area's training part: every submap of its training runs outside the test
-    rectangles; positives within the positive radius (itself excluded), non-negatives within
-    the non-negative radius (itself included), as the released generators do."""
+def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius=None,
+                         sensor: Optional[str] = None) -> TrainingSet:
+    """Tuples of one area's training part: every submap of its training runs (only those of
+    ``sensor`` if given) outside the test rectangles; positives within the positive radius
+    (itself excluded), non-negatives within the non-negative radius (itself included), as the
+    released generators do."""
     area = get_area(area)
     if area.train_dir is None:
         raise ValueError(f"area {area.name!r} has no training part")
@@ -111,6 +114,7 @@ def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius
     runs = list_runs(root, area)
     if area.drop_last_train_run and runs:
         runs = runs[:-1]
+    runs = select_runs(area, runs, sensor)
     paths, stamps, xy = [], [], []
     for run in runs:
         loc = read_locations(root / area.folder / run / area.train_csv)

@@ -7,7 +7,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Dict, Optional, Union
+from typing import Dict, Optional, Tuple, Union
 
 import numpy as np
 
@@ -40,6 +40,7 @@ class SynthConfig:
     change: float = 1.0  # how much the scene changes between runs (0 = identical)
     moving: int = 12
     seed: int = 0
+    sensors: Tuple[str, ...] = ()  # sensor of each run, cycled; empty: every run ``sensor``
 
 
 PRESETS: Dict[str, SynthConfig] = {
@@ -47,6 +48,10 @@ PRESETS: Dict[str, SynthConfig] = {
                         test_spacing=20.0, train_spacing=20.0, moving=4),
     "demo": SynthConfig(blocks=2, runs=5, beams=32, azimuths=720, scan_spacing=2.5),
     "full": SynthConfig(blocks=6, runs=20, beams=64, azimuths=1800, scan_spacing=1.0),
+    # enough queries to tell methods apart, and runs of both sensors (two of each in turn, so
+    # that each sensor drives both directions) for the cross-sensor protocols
+    "bench": SynthConfig(blocks=6, runs=16, beams=32, azimuths=720, scan_spacing=4.0,
+                         sensors=("spinning", "spinning", "pushbroom", "pushbroom")),
 }
 
 TEST_DIR, TEST_CSV = "pointcloud_20m", "pointcloud_locations_20m.csv"
@@ -61,15 +66,26 @@ def synth_area(cfg: SynthConfig, folder: str = "synth") -> Area:
                for j in range(cfg.blocks) if (i + j) % 2 == 0]
     return Area(name=folder, folder=folder, test_runs=None, test_dir=TEST_DIR, test_csv=TEST_CSV,
                 train_dir=TRAIN_DIR, train_csv=TRAIN_CSV, test_centres=tuple(centres),
-                test_half_size=0.5 * pitch + 1.0)
+                test_half_size=0.5 * pitch + 1.0,
+                extra={f"sensor/{run_name(r)}": run_sensor(cfg, r) for r in range(cfg.runs)})
 
 
-def _sensor(cfg: SynthConfig):
-    if cfg.sensor == "spinning":
+def run_name(r: int) -> str:
+    return f"run_{r:02d}"
+
+
+def run_sensor(cfg: SynthConfig, r: int) -> str:
+    """The sensor of run ``r``: ``cfg.sensors`` in turn, else ``cfg.sensor``."""
+    return cfg.sensors[r % len(cfg.sensors)] if cfg.sensors else cfg.sensor
+
+
+def _sensor(cfg: SynthConfig, name: Optional[str] = None):
+    name = cfg.sensor if name is None else name
+    if name == "spinning":
         return SpinningLidar(beams=cfg.beams, azimuths=cfg.azimuths)
-    if cfg.sensor == "pushbroom":
+    if name == "pushbroom":
         return PushBroomLidar()
-    raise ValueError(f"sensor: unknown {cfg.sensor!r}, expected 'spinning' or 'pushbroom'")
+    raise ValueError(f"sensor: unknown {name!r}, expected 'spinning' or 'pushbroom'")
 
 
 def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
@@ -82,7 +98,10 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         cfg = PRESETS[preset]
     else:
         cfg = preset
+    if "sensor" in overrides and "sensors" not in overrides:
+        overrides["sensors"] = ()  # one sensor asked for: every run
     cfg = replace(cfg, **overrides)
+    sensors = {r: _sensor(cfg, run_sensor(cfg, r)) for r in range(cfg.runs)}  # unknown: refused
     area = synth_area(cfg)
     root = Path(out_root)
     base = root / area.folder
@@ -91,19 +110,18 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
     atomic_write_bytes(base / "synth_config.json", json.dumps(asdict(cfg), indent=1).encode())
     town = make_town(cfg.seed, cfg.blocks)
     route = serpentine_loop(town)
-    sensor = _sensor(cfg)
     pitch = town.block + town.road
     extent = (-pitch, -pitch, town.size + pitch, town.size + pitch)
     stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
              "train_submaps": 0, "rebuilt": 0}
     for r in range(cfg.runs):
         rng = np.random.default_rng([cfg.seed, r])
-        run = f"run_{r:02d}"
+        run, sensor = run_name(r), sensors[r]
         t0 = time.perf_counter()
         caster = RayCaster(objects_to_triangles(run_objects(town, r, cfg.seed, cfg.change),
                                                 extent, seed=cfg.seed + r))
         lane = float(rng.choice([1.8, 1.8, 5.0]) + rng.uniform(-0.4, 0.4))
-        spacing = cfg.line_spacing if cfg.sensor == "pushbroom" else cfg.scan_spacing
+        spacing = cfg.line_spacing if run_sensor(cfg, r) == "pushbroom" else cfg.scan_spacing
         poses, times = drive(route, spacing, lane=lane, reverse=bool(r % 2),
                              start=float(rng.uniform(0, 2 * cfg.train_spacing)))
         scans = []
@@ -142,4 +160,3 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
 
 def _const(points: np.ndarray):
     return lambda: points
-

@@ -8,9 +8,10 @@ from typing import Dict
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..pnv.areas import Area
-from ..pnv.evaluation_sets import build_evaluation_sets
-from ..pnv.layout import PathLike, read_submap
+from ..data.pnv.areas import Area
+from ..data.pnv.evaluation_sets import build_evaluation_sets
+from ..data.pnv.layout import PathLike, read_submap
+from .recall import evaluate_descriptors
 
 
 def occupancy_descriptor(cloud: np.ndarray, bins: int = 8, layers: int = 4) -> np.ndarray:
@@ -29,8 +30,8 @@ def overlap_score(a: np.ndarray, b: np.ndarray, radius: float = 0.05) -> float:
 
 
 def difficulty_report(root: PathLike, area: Area, max_pairs: int = 200, seed: int = 0) -> Dict:
-    """AR@1 of the occupancy descriptor, and mean overlap of same-place / 50 m-apart pairs."""
-    from ...evaluation.recall import evaluate_descriptors
+    """AR@1 of the occupancy descriptor (with its per-query hit table, ``occupancy_hits``, for
+    intervals), and mean overlap of same-place / 50 m-apart pairs."""
     db, q = build_evaluation_sets(root, area)
     cache: Dict[str, np.ndarray] = {}
 
@@ -62,7 +63,7 @@ def difficulty_report(root: PathLike, area: Area, max_pairs: int = 200, seed: in
                 same.append(overlap_score(cloud(e), cloud(db[i][near])))
                 far.append(overlap_score(cloud(e), cloud(db[i][int(rng.choice(away))])))
     return {"occupancy_ar@1": res["ar@1"], "occupancy_ar@1%": res["ar@1%"],
-            "occupancy_recall_at_n": res["recall_at_n"],
+            "occupancy_recall_at_n": res["recall_at_n"], "occupancy_hits": res["hits"],
             "same_place_overlap": float(np.mean(same)) if same else float("nan"),
             "far_overlap": float(np.mean(far)) if far else float("nan"), "pairs": len(same),
             "num_queries": res["num_queries"]}
