@@ -187,6 +187,38 @@ def test_pose_topic_interpolated_to_scan_times(tmp_path, kind, odometry):
     np.testing.assert_allclose(yaw, [0.2, 0.5], atol=1e-9)
 
 
+def test_tf_topic_follows_the_named_child_frame(tmp_path):
+    from minkunext.data.recording import read_recording
+    ts = _types(False)
+    T = ts.types
+    pose_at = {t: yaw_pose(2.0 * t, 1.0, 0.3 * t) for t in (0.0, 1.0, 2.0)}
+
+    def tf(t, child, m):
+        from scipy.spatial.transform import Rotation
+        q = Rotation.from_matrix(m[:3, :3]).as_quat()
+        return T["geometry_msgs/msg/TransformStamped"](
+            header=_header(ts, t, "map"), child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=m[0, 3], y=m[1, 3], z=m[2, 3]),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])))
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    typ, pc2 = "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/PointCloud2"
+    with Writer(tmp_path / "tf", version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        ctf = w.add_connection("/tf", typ, typestore=ts)
+        cpc = w.add_connection("/points", pc2, typestore=ts)
+        for t, m in pose_at.items():  # base_link moves; 'wheel' is a decoy child frame
+            msg = T[typ](transforms=[tf(t, "wheel", np.eye(4)), tf(t, "base_link", m)])
+            w.write(ctf, int(t * 1e9) + 1, ts.serialize_cdr(msg, typ))
+        w.write(cpc, int(1.5e9), ts.serialize_cdr(_cloud(ts, 1.5, _points(10), PADDED), pc2))
+    rec = read_recording(tmp_path / "tf", "/points", "/tf", pose_frame="base_link")
+    np.testing.assert_allclose(rec.poses[0][:3, 3], [3.0, 1.0, 0.0], atol=1e-9)
+    with pytest.raises(ValueError, match=r"several frames \['base_link', 'wheel'\]"):
+        read_recording(tmp_path / "tf", "/points", "/tf")
+    with pytest.raises(ValueError, match=r"no transform to frame 'lidar'"):
+        read_recording(tmp_path / "tf", "/points", "/tf", pose_frame="lidar")
+
+
 def _drive(n: int = 12, step: float = 1.0):
     scene = metric_scene(seed=1)
     gt = np.stack([yaw_pose(step * i - 6.0, 0.3 * np.sin(i / 3), 0.02 * i, z=1.7) for i in range(n)])

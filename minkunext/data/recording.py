@@ -20,7 +20,8 @@ log = logging.getLogger(__name__)
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry",
-              "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TransformStamped")
+              "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/TransformStamped",
+              "tf2_msgs/msg/TFMessage")
 # sensor_msgs/PointField datatypes -> numpy scalar kinds (byte order added per message)
 _POINTFIELD = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 
@@ -224,28 +225,44 @@ def _pose_matrix(position, orientation) -> np.ndarray:
     return m
 
 
-def read_pose_topic(path: PathLike, topic: str) -> Tuple[np.ndarray, np.ndarray]:
+def read_pose_topic(path: PathLike, topic: str, child_frame: Optional[str] = None
+                    ) -> Tuple[np.ndarray, np.ndarray]:
     """(times [M] in seconds, poses [M, 4, 4]) from a PoseStamped / Odometry /
-    PoseWithCovarianceStamped / TransformStamped topic, sorted by time."""
+    PoseWithCovarianceStamped / TransformStamped topic, or from a ``/tf`` topic (TFMessage): the
+    transforms to ``child_frame`` (needed when the topic carries several child frames); sorted
+    by time."""
     reader = _open(path)
-    times, poses = [], []
+    times, poses, children = [], [], set()
     try:
         conns = _connections(reader, path, topic, POSE_TYPES)
         for conn, t, msg in _messages(reader, conns, path, topic):
-            if conn.msgtype.endswith("TransformStamped"):
-                pos, rot = msg.transform.translation, msg.transform.rotation
+            if conn.msgtype.endswith("TFMessage"):
+                items = []
+                for tf in msg.transforms:
+                    children.add(tf.child_frame_id)
+                    if child_frame is None or tf.child_frame_id == child_frame:
+                        items.append((tf, tf.transform.translation, tf.transform.rotation))
+            elif conn.msgtype.endswith("TransformStamped"):
+                items = [(msg, msg.transform.translation, msg.transform.rotation)]
             else:
                 pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
-                pos, rot = pose.position, pose.orientation
-            try:
-                poses.append(_pose_matrix(pos, rot))
-            except ValueError as e:
-                raise ValueError(f"{path}: topic {topic!r}: {e}") from None
-            times.append(_stamp(msg, t))
+                items = [(msg, pose.position, pose.orientation)]
+            for stamped, pos, rot in items:
+                try:
+                    poses.append(_pose_matrix(pos, rot))
+                except ValueError as e:
+                    raise ValueError(f"{path}: topic {topic!r}: {e}") from None
+                times.append(_stamp(stamped, t))
     finally:
         reader.close()
+    if len(children) > 1 and child_frame is None:
+        raise ValueError(f"{path}: topic {topic!r} carries transforms to several frames "
+                         f"{sorted(children)}; name the one to follow (child_frame / "
+                         "--pose-frame)")
     if not times:
-        raise ValueError(f"{path}: topic {topic!r} has no messages")
+        raise ValueError(f"{path}: topic {topic!r} has no " + (
+            f"transform to frame {child_frame!r} (it has {sorted(children)})"
+            if child_frame is not None else "messages"))
     order = np.argsort(times, kind="stable")
     return np.asarray(times)[order], np.asarray(poses)[order]
 
@@ -306,8 +323,8 @@ def odometry_poses(scans: Sequence[np.ndarray], max_range: float = 100.0,
     return np.stack([odo(s) for s in scans]) if len(scans) else np.zeros((0, 4, 4))
 
 
-def _posed(path, times, pose_topic, max_gap):
-    pt, pp = read_pose_topic(path, pose_topic)
+def _posed(path, times, pose_topic, max_gap, pose_frame=None):
+    pt, pp = read_pose_topic(path, pose_topic, pose_frame)
     poses, ok = interpolate_poses(np.asarray(times), pt, pp, max_gap)
     if not ok.any():
         raise ValueError(f"{path}: no scan lies within the pose topic {pose_topic!r} "
@@ -319,9 +336,11 @@ def _posed(path, times, pose_topic, max_gap):
 
 
 def read_recording(path: PathLike, topic: str, pose_topic: Optional[str] = None,
-                   max_scans: Optional[int] = None, max_gap: float = 0.5) -> Recording:
+                   max_scans: Optional[int] = None, max_gap: float = 0.5,
+                   pose_frame: Optional[str] = None) -> Recording:
     """Scans (in memory) and, with ``pose_topic``, their interpolated poses; scans outside the
-    pose topic's time range are dropped. For long recordings use :func:`recording_to_submaps`."""
+    pose topic's time range are dropped (``pose_frame``: the child frame of a ``/tf`` topic).
+    For long recordings use :func:`recording_to_submaps`."""
     times, scans = [], []
     gen = iter_scans(path, topic)
     try:
@@ -337,7 +356,7 @@ def read_recording(path: PathLike, topic: str, pose_topic: Optional[str] = None,
     times = np.asarray(times)
     if pose_topic is None:
         return Recording(times, scans, None)
-    poses, ok = _posed(path, times, pose_topic, max_gap)
+    poses, ok = _posed(path, times, pose_topic, max_gap, pose_frame)
     return Recording(times[ok], [s for s, k in zip(scans, ok) if k], poses[ok])
 
 
@@ -346,10 +365,11 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
                          options: SubmapOptions = SubmapOptions(),
                          sensor_to_body: Optional[np.ndarray] = None,
                          max_range: float = 100.0, max_gap: float = 0.5, progress: bool = True,
-                         anchors: bool = True, anchor_voxel: float = 0.1,
-                         **build_options) -> Locations:
+                         pose_frame: Optional[str] = None, anchors: bool = True,
+                         anchor_voxel: float = 0.1, **build_options) -> Locations:
     """Benchmark-style submaps of a recording (see :func:`build_submaps`). Poses come from
-    ``pose_topic`` (``sensor_to_body`` maps the LiDAR into the pose's frame) or, without one,
+    ``pose_topic`` (``pose_frame``: the child frame of a ``/tf`` topic; ``sensor_to_body`` maps
+    the LiDAR into the pose's frame) or, without one,
     from KISS-ICP odometry. One pass reads the scan times (and runs the odometry); the builder
     then reads each scan by its bag time (:class:`ScanReader`), so the recording is neither held
     in memory nor copied. With ``anchors`` the scan each submap is named after is kept (thinned
@@ -368,7 +388,7 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
         if not keys:
             raise ValueError(f"{path}: topic {topic!r} has no messages")
         if odo is None:
-            poses, ok = _posed(path, times, pose_topic, max_gap)
+            poses, ok = _posed(path, times, pose_topic, max_gap, pose_frame)
             keys = [x for x, keep in zip(keys, ok) if keep]
             times = list(np.asarray(times)[ok])
             poses = poses[ok]
