@@ -231,6 +231,15 @@ def test_layout_bad_input(tmp_path):
     write_submap(tmp_path / "b.bin", np.zeros((10, 3)))
     with pytest.raises(ValueError, match="b.bin: 10 points, expected 4096"):
         read_submap(tmp_path / "b.bin")
+    (tmp_path / "empty.bin").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"empty.bin: empty file \(0 bytes\)"):
+        read_submap(tmp_path / "empty.bin", None)
+    # a 6,144-point KITTI scan has a benchmark submap's size (98,304 bytes) but not its values
+    rng = np.random.default_rng(0)
+    np.c_[rng.uniform(-60, 60, (6144, 3)), rng.uniform(0, 1, 6144)].astype(np.float32).tofile(
+        tmp_path / "kitti.bin")
+    with pytest.raises(ValueError, match="kitti.bin: values up to .*not a normalised submap"):
+        read_submap(tmp_path / "kitti.bin")
     (tmp_path / "c.csv").write_text("timestamp,northing\n1,2\n")
     with pytest.raises(ValueError, match=r"c.csv: missing column\(s\) \['easting'\]"):
         read_locations(tmp_path / "c.csv")

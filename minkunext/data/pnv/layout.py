@@ -14,6 +14,9 @@ from ...atomic import atomic_write_bytes
 from .areas import Area
 
 PathLike = Union[str, os.PathLike]
+# benchmark submaps lie in [-1, 1]; beyond this (a rotated or jittered copy stays far below) the
+# file is another format, e.g. float32 scan data decoded as float64
+MAX_SUBMAP_ABS = 10.0
 
 
 @dataclass
@@ -79,6 +82,8 @@ def read_submap(path: PathLike, num_points: Optional[int] = 4096) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: submap not found")
     size = path.stat().st_size
+    if size == 0:
+        raise ValueError(f"{path}: empty file (0 bytes)")
     if size % 24:
         raise ValueError(f"{path}: {size} bytes is not a multiple of 24 (float64 x, y, z)")
     pts = np.fromfile(path, dtype=np.float64).reshape(-1, 3)
@@ -86,6 +91,10 @@ def read_submap(path: PathLike, num_points: Optional[int] = 4096) -> np.ndarray:
         raise ValueError(f"{path}: {pts.shape[0]} points, expected {num_points}")
     if not np.isfinite(pts).all():
         raise ValueError(f"{path}: contains NaN or Inf")
+    m = float(np.abs(pts).max())
+    if m > MAX_SUBMAP_ABS:
+        raise ValueError(f"{path}: values up to {m:.3g}, not a normalised submap (benchmark "
+                         "submaps lie in [-1, 1]; a raw metric scan? embed it with --raw)")
     return pts
 
 
