@@ -252,6 +252,15 @@ def test_bad_input_names_the_file(runs, tmp_path, capsys):
     data.write_bytes(data.read_bytes()[:-10])
     with pytest.raises(ValueError, match="does not match its sha256"):
         PlaceMap.load(folder)
+    meta = json.loads(before)
+    meta["index"]["bogus"] = 1
+    (folder / "map.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="map.json: bad index settings"):
+        PlaceMap.load(folder)
+    del meta["model"]
+    (folder / "map.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"map.json: missing entries \['model'\]"):
+        PlaceMap.load(folder)
     assert main(["localize", str(junk), "--map", str(tmp_path / "nomap")]) == 2
     assert "nomap" in capsys.readouterr().err
 

@@ -259,6 +259,14 @@ class PlaceMap:
         if meta.get("version") != MAP_VERSION:
             raise ValueError(f"{meta_path}: map version {meta.get('version')!r}, this minkunext "
                              f"reads version {MAP_VERSION}")
+        missing = [k for k in ("model", "descriptor_dim", "retrieval", "index", "files")
+                   if k not in meta]
+        if missing:
+            raise ValueError(f"{meta_path}: missing entries {missing}")
+        try:
+            opts = IndexOptions(**meta["index"])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{meta_path}: bad index settings ({e})") from None
         paths = {}
         for role in ("data", "index"):
             entry = (meta.get("files") or {}).get(role) or {}
@@ -275,9 +283,11 @@ class PlaceMap:
         except (ValueError, KeyError, OSError) as e:
             raise ValueError(f"{paths['data']}: not a map data file ({e})") from None
         from ..evaluation.index import DescriptorIndex
-        opts = IndexOptions(**meta.get("index", {}))
         index = DescriptorIndex.load(paths["index"], nprobe=opts.nprobe)
-        pm = cls(desc, pos, src, {k: v for k, v in meta.items() if k != "files"}, folder)
+        try:
+            pm = cls(desc, pos, src, {k: v for k, v in meta.items() if k != "files"}, folder)
+        except ValueError as e:
+            raise ValueError(f"{paths['data']}: {e}") from None
         expected = pm._indexed(pm.descriptors).shape[1]
         if index.dim != expected or len(index) != len(pm):
             raise ValueError(f"{paths['index']}: index of {len(index)} x {index.dim} does not "
