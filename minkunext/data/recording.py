@@ -1,8 +1,10 @@
 """Recordings as users have them: ROS1 ``.bag``, ROS2 bag folders, ``.mcap`` and ``.db3`` files,
 read with ``rosbags`` (no ROS install; the ``ros`` extra). ``sensor_msgs/PointCloud2`` scans are
 decoded by field name (any padding, point step, row step, endianness), poses come from an optional
-``PoseStamped`` / ``Odometry`` topic, or from LiDAR odometry (``kiss-icp``, the ``odometry`` extra)
-when the recording has none, so that a map can still be built."""
+``PoseStamped`` / ``Odometry`` / ``/tf`` topic interpolated to the scan times, or from LiDAR
+odometry (``kiss-icp``, the ``odometry`` extra) when the recording has none, so that a map can
+still be built. :func:`recording_to_submaps` streams a recording of any length into the submap
+builder."""
 from __future__ import annotations
 
 import io
