@@ -47,6 +47,14 @@ def test_raw_scan_and_prepared_submap_share_the_metric_cell(tmp_path, rng):
     # one unit is the same number of metres in both (so 0.01-cells are the same size):
     assert wall_gap(raw) * frame.metres_per_unit == pytest.approx(metric_gap, rel=0.01)
     assert wall_gap(prepared) * frame.metres_per_unit == pytest.approx(metric_gap, rel=0.01)
+    # quantised as the model does (0.01 cells), the facades are the same number of cells apart
+    from minkunext.sparse.quantize import quantize
+    gaps = []
+    for sub in (raw, prepared):
+        cells, _ = quantize(sub, 0.01)
+        gaps.append(wall_gap(cells.numpy().astype(float)))
+    assert gaps[0] == pytest.approx(gaps[1], abs=1.0)
+    assert gaps[0] == pytest.approx(metric_gap / (0.01 * frame.metres_per_unit), rel=0.02)  # 68
     # the benchmark's per-submap rule scales an 80 m scan by its farthest point instead
     uncropped = SubmapFrame(crop=None, scale="max", num_points=1024).apply(scene)
     assert wall_gap(uncropped) < 0.4 * wall_gap(raw)

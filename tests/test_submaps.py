@@ -182,7 +182,11 @@ def test_builder_on_real_kitti(tmp_path):
     loc = build_submaps(files, poses[frames], tmp_path, "kitti00", timestamps=frames,
                         options=SubmapOptions(length=2.0, spacing=1.0), progress=False,
                         sensor_to_world=KITTI_VELO_TO_CAM, world_fix=KITTI_CAM_TO_ZUP)
-    assert len(loc) >= 2 and np.all(np.diff(loc.northing) > 0.5)  # driving forward (+y)
+    # 2 m submaps every 1 m of the 2.9 m driven, named by their middle frame; northing is the
+    # camera's forward axis (KITTI z), easting its x: driving forward is +northing
+    assert loc.timestamps == ["1", "3"]
+    assert np.allclose(loc.northing, poses[[1, 3], 2, 3]) and np.allclose(loc.easting, poses[[1, 3], 0, 3])
+    assert np.all(np.diff(loc.northing) > 0.5)
     for t in loc.timestamps:
         assert_valid_submap(read_submap(tmp_path / "kitti00" / "pointcloud_submaps" / f"{t}.bin"))
     # the calibration convention puts consecutive scans on top of each other
