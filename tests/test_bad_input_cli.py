@@ -3,6 +3,7 @@ exit code 2 (130 for Ctrl-C), argument ranges are checked at parse time, output 
 any work, folders skip hidden / temporary files (or bad ones with --skip-bad), and a resumed
 synth rebuilds files that differ from what it wrote."""
 import errno
+import re
 import shutil
 
 import numpy as np
@@ -19,7 +20,8 @@ def _run(argv, capsys):
 
 
 def _one_line(err):
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    """The only line on stderr besides progress bars."""
+    lines = [ln for ln in err.splitlines() if ln.strip() and not re.search(r"\d+/\d+ \[", ln)]
     assert len(lines) == 1 and "Traceback" not in err, err
     return lines[0]
 
@@ -54,7 +56,7 @@ def test_input_error_classes_are_one_line_exit_2(monkeypatch, capsys, case):
     monkeypatch.setattr(cli, "_cmd_models", cmd)
     rc, _, err = _run(["models"], capsys)
     assert rc == code
-    assert __import__("re").search(pattern, _one_line(err)), err
+    assert re.search(pattern, _one_line(err)), err
 
 
 def _raise_in_package(exc):
@@ -181,7 +183,7 @@ OUTPUTS = {
 def test_output_paths_are_checked_before_any_work(tmp_path, maps, capsys, case):
     argv, pattern = OUTPUTS[case]
     rc, out, err = _run(argv(tmp_path, maps), capsys)
-    assert rc == 2 and __import__("re").search(pattern, _one_line(err)), err
+    assert rc == 2 and re.search(pattern, _one_line(err)), err
     assert "device:" not in out and "note:" not in out  # no model was loaded: no work done
 
 
@@ -271,3 +273,22 @@ def test_a_checkpoint_missing_a_field_is_named(tmp_path, maps, capsys, drop):
     rc, out, err = _run(["embed", str(maps / "maps"), "--checkpoint", str(tmp_path / "bad.pt"),
                          "--out", str(tmp_path / "d.npz"), "--device", "cpu"], capsys)
     assert rc == 2 and f"bad.pt: minkunext checkpoint without {drop}" in _one_line(err)
+
+
+def test_embed_never_writes_non_finite_descriptors_and_names_the_files(tmp_path, maps, capsys):
+    """Finite but huge weights overflow to Inf / NaN: before, the .npz held NaN rows."""
+    import torch
+
+    from minkunext.models import load_pretrained
+    from minkunext.models.checkpoint import save_checkpoint
+    model = load_pretrained(maps / "m.pt")
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.dim() > 1:
+                p.mul_(1e12)
+    save_checkpoint(model, tmp_path / "huge.pt")
+    rc, out, err = _run(["embed", str(maps / "maps"), "--checkpoint", str(tmp_path / "huge.pt"),
+                         "--out", str(tmp_path / "d.npz"), "--device", "cpu"], capsys)
+    line = _one_line(err)
+    assert rc == 2 and "000.bin" in line and "003.bin" in line and "with NaN or Inf" in line
+    assert "clouds[" not in line and not (tmp_path / "d.npz").exists()
