@@ -382,7 +382,13 @@ def recording_to_submaps(path: PathLike, topic: str, out_root: PathLike, run_dir
     with ScanReader(path, topic) as sr:
         odo = Odometry(max_range=max_range) if pose_topic is None else None
         times, keys, poses = [], [], []
-        for i, (t_ns, msg) in enumerate(sr.messages()):
+        stream = sr.messages()
+        if progress:
+            from tqdm import tqdm
+            stream = tqdm(stream, total=sum(int(getattr(c, "msgcount", 0)) for c in sr.conns)
+                          or None, desc="odometry" if odo is not None else "scan times",
+                          unit="scan")
+        for i, (t_ns, msg) in enumerate(stream):
             times.append(_stamp(msg, t_ns))
             keys.append(i)
             if odo is not None:
