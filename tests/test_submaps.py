@@ -137,6 +137,10 @@ def test_prepare_run_takes_poses_by_frame_number(tmp_path, rng):
     opts = SubmapOptions(length=8.0, spacing=8.0, frame=SubmapFrame(num_points=512))
     with pytest.raises(ValueError, match="23 poses for 10 scans"):
         prepare_run(scan_dir, poses, tmp_path / "out", "r", options=opts, progress=False)
+    # as many poses as scans, but rows are not the frames the scans are named by: refused
+    few = _pose_csv(tmp_path / "few.csv", [0, 2, 4, 6, 8, 10, 12, 14, 16, 18])
+    with pytest.raises(ValueError, match="000004.bin: named frame 4 but would take the pose of frame 2"):
+        prepare_run(scan_dir, few, tmp_path / "out", "r", options=opts, progress=False)
     r = prepare_run(scan_dir, poses, tmp_path / "out", "r", options=opts, frames_from_names=True,
                     progress=False, subdir="sub", csv_name="loc.csv")
     loc = r["locations"]

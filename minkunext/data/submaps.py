@@ -317,6 +317,13 @@ def prepare_run(scans: Union[PathLike, Sequence[PathLike]], poses: PathLike, out
         raise ValueError(f"{poses}: {len(table)} poses for {len(files)} scans in {scans} (if the "
                          "scans are named by frame number, use frames_from_names / "
                          "--frames-from-names)")
+    elif table.frames is not None:  # never give a scan named by a frame another frame's pose
+        for f, frame in zip(files, table.frames):
+            stem = Path(f).name.split(".")[0]
+            if stem.isdigit() and int(stem) != int(frame):
+                raise ValueError(f"{f}: named frame {int(stem)} but would take the pose of frame "
+                                 f"{int(frame)} (row order of {poses}); use frames_from_names / "
+                                 "--frames-from-names")
     stamps = [str(int(round(t * 1e6))) for t in table.times]
     calib = (KITTI_VELO_TO_CAM, KITTI_CAM_TO_ZUP) if kitti else (None, None)
     counts: dict = {}
