@@ -198,3 +198,11 @@ def test_real_wrong_place_is_rejected_and_the_next_candidate_used():
     r = refine_pose(query, [(wrong, np.eye(4)), (read_points(k / "000000.bin"), np.eye(4))])
     # measured fitness: 0.24 against the wrong street, 0.63 against frame 0 (11.7 m away)
     assert r.tried[0][1] < 0.4 <= r.tried[1][1] and r.ok and r.candidate == 1
+
+
+def test_refinement_to_dict_is_plain_json(pair):
+    import json
+    from minkunext.mapping.refine import Refinement
+    r = Refinement(np.eye(4), np.eye(4), 0.0, float("inf"), tried=[(0, 0.0)])
+    doc = json.loads(json.dumps(r.to_dict(), allow_nan=False))
+    assert doc["rmse"] is None and doc["ok"] is False and doc["pose"][0] == [1.0, 0.0, 0.0, 0.0]

@@ -74,9 +74,11 @@ class Refinement:
 
     def to_dict(self) -> dict:
         return {"ok": bool(self.ok), "candidate": int(self.candidate),
-                "fitness": round(float(self.fitness), 4), "rmse": round(float(self.rmse), 4),
+                "fitness": round(float(self.fitness), 4),
+                "rmse": round(float(self.rmse), 4) if np.isfinite(self.rmse) else None,
                 "yaw_init_deg": round(float(np.degrees(self.yaw_init)), 2),
                 "pose": np.round(self.pose, 6).tolist(),
+                "transform": np.round(self.transform, 6).tolist(),
                 "tried": [[int(c), round(float(f), 4)] for c, f in self.tried],
                 "seconds": round(float(self.seconds), 4)}
 
@@ -94,6 +96,7 @@ def _checked(points, name: str) -> np.ndarray:
 
 
 def yaw_matrix(yaw: float, tx: float = 0.0, ty: float = 0.0) -> np.ndarray:
+    """A 4x4 rotation by ``yaw`` radians about z with an XY translation."""
     m = np.eye(4)
     c, s = np.cos(yaw), np.sin(yaw)
     m[:2, :2] = [[c, -s], [s, c]]
