@@ -61,8 +61,13 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluation.bootstrap import check_bootstrap, with_intervals
     from .evaluation.report import results_markdown, write_results
     check_bootstrap(args.bootstrap)
+    areas = args.areas
+    if args.sensor:  # only the test runs of one sensor (refused where an area has none)
+        from .data.pnv import get_area
+        from .data.pnv.sensors import sensor_area
+        areas = [sensor_area(get_area(a), args.sensor) for a in areas]
     model, _ = _load_model(args)
-    results = evaluate(model, args.root, areas=args.areas, batch_size=args.batch_size,
+    results = evaluate(model, args.root, areas=areas, batch_size=args.batch_size,
                        device=args.device, skip_bad=args.skip_bad)
     results = with_intervals(results, args.bootstrap)
     label = args.checkpoint or f"{args.model} (untrained)"
@@ -278,14 +283,20 @@ def _training_data(args: argparse.Namespace):
     """(training set, validation [(root, Area)]) from --tuples, --areas or --protocol."""
     from .data.pnv import PROTOCOLS, build_training_tuples, get_area, import_training_pickle
     from .data.pnv.tuples import TrainingSet, area_training_tuples, concat_training_sets
+    if args.sensor and (args.tuples or not args.areas):
+        raise ValueError("--sensor: selects the runs of --areas (not of --tuples or --protocol)")
     if args.tuples:
         ts = (TrainingSet.load(args.tuples) if args.tuples.endswith(".npz")
               else import_training_pickle(args.tuples))
         names = args.areas or []
     elif args.areas:
         areas = [get_area(a) for a in args.areas]
-        ts = concat_training_sets([area_training_tuples(args.root, a) for a in areas])
+        ts = concat_training_sets([area_training_tuples(args.root, a, sensor=args.sensor)
+                                   for a in areas])
         names = areas
+        if args.sensor:  # validate on the test runs of the training sensor
+            from .data.pnv.sensors import sensor_area
+            names = [sensor_area(a, args.sensor) for a in areas]
     else:
         ts = build_training_tuples(args.root, args.protocol)
         names = [n for n in PROTOCOLS[args.protocol]]
@@ -484,6 +495,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for results.md, results.json, recall.png")
     p.add_argument("--bootstrap", type=positive_int, default=1000, metavar="N",
                    help="resamples of the queries for the 95 %% intervals (default 1000)")
+    p.add_argument("--sensor", choices=["spinning", "pushbroom"],
+                   help="evaluate only the test runs of this sensor (areas recording a sensor "
+                   "per run, e.g. the 'bench' town; cross-sensor: train --sensor pushbroom)")
     p.set_defaults(func=_cmd_evaluate)
     p = sub.add_parser("eval-sets", help="write the evaluation pickles of areas")
     p.add_argument("--root", required=True)
@@ -509,6 +523,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-areas", nargs="+", help="validate on these areas (default: the "
                    "training areas that have test sets)")
     p.add_argument("--no-val", action="store_true", help="no validation")
+    p.add_argument("--sensor", choices=["spinning", "pushbroom"],
+                   help="with --areas: train on the runs of this sensor only (validation on "
+                   "its test runs)")
     p.add_argument("--set", nargs="+", metavar="KEY=VALUE", help="override config keys, e.g. "
                    "lr=0.002 augmentation.erase_p=0.2")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pth")

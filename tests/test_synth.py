@@ -149,3 +149,25 @@ def test_cross_sensor_protocols_select_runs_by_sensor(mixed, tiny):
 def test_unknown_sensor_of_a_run_is_refused(tmp_path):
     with pytest.raises(ValueError, match="sensor: unknown 'lidar9'"):
         generate_town(tmp_path, "tiny", progress=False, sensors=("spinning", "lidar9"))
+
+
+def test_cli_sensor_selection(mixed, tiny, capsys):
+    import json
+
+    from minkunext.cli import main
+    root, _ = mixed
+    area = str(root / "synth" / "area.json")
+    out = root / "res_pushbroom"
+    assert main(["evaluate", "--root", str(root), "--areas", area, "--model", "minkloc3d",
+                 "--sensor", "pushbroom", "--bootstrap", "50", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    runs = {p.split("/")[1] for p in res["synth-pushbroom"]["hits"]["queries"]}
+    assert runs <= {"run_02", "run_03"} and len(res["synth-pushbroom"]["ar@1_ci"]) == 2
+    troot, _ = tiny
+    capsys.readouterr()
+    assert main(["evaluate", "--root", str(troot), "--areas", str(troot / "synth" / "area.json"),
+                 "--sensor", "pushbroom"]) == 2
+    assert "has no runs of sensor 'pushbroom'" in capsys.readouterr().err
+    assert main(["train", "--root", str(root), "--sensor", "spinning", "--out",
+                 str(root / "t")]) == 2
+    assert "--sensor: selects the runs of --areas" in capsys.readouterr().err
