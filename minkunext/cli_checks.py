@@ -147,6 +147,22 @@ def is_input_error(e: BaseException) -> bool:
     return True
 
 
+def _file_being_read(tb) -> Optional[str]:
+    """The existing file named by a ``path`` / ``filename`` / ``file`` local of the innermost
+    frame of this package that has one."""
+    frames = []
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.startswith(_PACKAGE):
+            frames.append(tb.tb_frame)
+        tb = tb.tb_next
+    for frame in reversed(frames):
+        for name in ("path", "filename", "file"):
+            v = frame.f_locals.get(name)
+            if isinstance(v, (str, os.PathLike)) and str(v) and Path(v).is_file():
+                return str(v)
+    return None
+
+
 def describe(e: BaseException) -> str:
     """One line naming the input of ``e`` where the error carries it."""
     if isinstance(e, OSError) and e.filename is not None:
@@ -159,6 +175,10 @@ def describe(e: BaseException) -> str:
         return f"missing key {key!r} in the input{at}"
     if isinstance(e, ZeroDivisionError):
         return f"division by zero{at}: an argument or input that must not be 0 is 0"
+    if isinstance(e, UnicodeDecodeError):  # carries no file name: the file our frame read
+        f = _file_being_read(e.__traceback__)
+        return (f"{f}: " if f else "") + f"not UTF-8 text ({e.reason} at byte {e.start}): a " \
+            f"binary file where a text file is expected?{at if not f else ''}"
     if isinstance(e, MemoryError) or type(e).__name__ == "OutOfMemoryError":
         first = (str(e).splitlines() or [""])[0]
         return "out of memory" + (f" ({first})" if first else "") + \

@@ -292,3 +292,16 @@ def test_embed_never_writes_non_finite_descriptors_and_names_the_files(tmp_path,
     line = _one_line(err)
     assert rc == 2 and "000.bin" in line and "003.bin" in line and "with NaN or Inf" in line
     assert "clouds[" not in line and not (tmp_path / "d.npz").exists()
+
+
+@pytest.mark.parametrize("command", ["train_config", "prepare_poses"])
+def test_a_binary_file_given_as_text_is_named(tmp_path, maps, capsys, command):
+    """UnicodeDecodeError carries no file name: the message must still say which file."""
+    junk = tmp_path / ("junk.yaml" if command == "train_config" else "junk.csv")
+    junk.write_bytes(bytes(range(128, 256)) * 4)
+    argv = (["train", "--root", str(tmp_path), "--config", str(junk)] if command == "train_config"
+            else ["prepare", "--scans", str(maps / "maps"), "--poses", str(junk), "--out",
+                  str(tmp_path / "area"), "--run", "r"])
+    rc, _, err = _run(argv, capsys)
+    line = _one_line(err)
+    assert rc == 2 and f"{junk}: not UTF-8 text" in line
