@@ -168,6 +168,15 @@ def test_cli_prepare_end_to_end(tmp_path, rng, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "no-return points at (0, 0, 0)" in out and "2 submaps" in out
+    # a submap changed after it was written (still a valid submap): its checksum tells, rebuilt
+    from minkunext.data.submaps import prepare_run as prep
+    sub = tmp_path / "o" / "r" / "pointcloud_20m"
+    first = sorted(sub.glob("*.bin"))[0]
+    good = first.read_bytes()
+    first.write_bytes(good[24:] + good[:24])  # rows rotated: same size, same values
+    r = prep(scan_dir, poses, tmp_path / "o", "r", progress=False,
+             options=SubmapOptions(length=6.0, spacing=4.0))
+    assert r["changed"] == 1 and first.read_bytes() == good
     assert main(args + ["--crop", "20"]) == 2
     assert "other options (options.frame.crop: 25.0 -> 20.0)" in capsys.readouterr().err
     assert main(args + ["--crop", "20", "--rebuild"]) == 0

@@ -14,6 +14,7 @@ from typing import Callable, List, Optional, Sequence, Union
 import numpy as np
 
 from ..atomic import atomic_write_bytes
+from .checksums import drop_damaged, record_digests
 from .frame import SubmapFrame
 from .pnv.layout import Locations, PathLike, read_submap, write_locations, write_submap
 from .preprocess import pack_cells
@@ -304,7 +305,8 @@ def prepare_run(scans: Union[PathLike, Sequence[PathLike]], poses: PathLike, out
     pose CSV) -> the run's submaps and location CSV. Scan i takes pose i, or with
     ``frames_from_names`` the pose of the frame its file is named by (by the CSV's ``frame``
     column where it has one). ``kitti``: KITTI camera-frame poses of Velodyne scans.
-    Returns {'locations', 'scans', 'points', 'no_return', 'record'}."""
+    Submaps whose size or SHA-256 differs from what the last run wrote are rebuilt.
+    Returns {'locations', 'scans', 'points', 'no_return', 'changed', 'record'}."""
     from .readers import list_scans, read_poses
     files = (list_scans(scans) if isinstance(scans, (str, os.PathLike)) else
              [Path(f) for f in scans])
@@ -327,13 +329,17 @@ def prepare_run(scans: Union[PathLike, Sequence[PathLike]], poses: PathLike, out
     stamps = [str(int(round(t * 1e6))) for t in table.times]
     calib = (KITTI_VELO_TO_CAM, KITTI_CAM_TO_ZUP) if kitti else (None, None)
     counts: dict = {}
+    folder = Path(out_root) / run / subdir
+    sums = Path(out_root) / run / f"{subdir}.sha256.json"  # files as written by the last run
+    rebuilt = drop_damaged(folder, sums)
     loc = build_submaps(files, table.poses, out_root, run, timestamps=stamps, options=options,
                         sensor_to_world=calib[0], world_fix=calib[1], csv_name=csv_name,
                         subdir=subdir, skip_bad=skip_bad, progress=progress, rebuild=rebuild,
                         fmt=fmt, counts=counts)
+    record_digests(folder, [f"{t}.bin" for t in loc.timestamps], sums)
     if counts.get("no_return"):
         log.info("dropped %d no-return points at (0, 0, 0) of %d read", counts["no_return"],
                  counts["points"])
     return {"locations": loc, "scans": len(files), "points": counts.get("points", 0),
-            "no_return": counts.get("no_return", 0),
+            "no_return": counts.get("no_return", 0), "changed": len(rebuilt),
             "record": record_path(Path(out_root) / run, subdir)}
