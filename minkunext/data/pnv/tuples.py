@@ -240,6 +240,6 @@ def import_training_pickle(path: PathLike) -> TrainingSet:
     return TrainingSet.from_lists(paths, stamps, np.asarray(xy, np.float64).reshape(-1, 2), pos, nn)
 
 
-__all__ = ["TrainingSet", "build_training_tuples", "area_training_tuples", "PROTOCOLS",
-           "export_pointnetvlad_pickle", "export_minkloc_pickle", "import_training_pickle",
-           "concat_training_sets"]
+__all__ = ["TrainingSet", "TrainingTuple", "build_training_tuples", "area_training_tuples",
+           "PROTOCOLS", "PROTOCOL_POSITIVE_RADIUS", "export_pointnetvlad_pickle",
+           "export_minkloc_pickle", "import_training_pickle", "concat_training_sets"]
