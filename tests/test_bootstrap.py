@@ -162,3 +162,27 @@ def test_reports_carry_intervals(rng, tmp_path):
     lo, hi = data["oxford"]["ar@1_ci"]
     assert f"{a['ar@1']:.1f} [{lo:.1f}, {hi:.1f}] / " in files["markdown"].read_text()
     assert "[" not in results_markdown(results).split("\n")[2]  # no intervals until computed
+
+
+def test_compare_command(rng, tmp_path, capsys):
+    from minkunext.cli import main
+    from minkunext.evaluation.report import write_methods, write_results
+    db, q, dd, qd = _toy_sets(rng)
+    a = evaluate_descriptors(db, q, dd, qd)
+    b = evaluate_descriptors(db, q, dd, [np.asarray(x) * 0.5 for x in qd])
+    write_results({"toy": a, "mean": {k: a[k] for k in ("ar@1", "ar@1%", "recall_at_n")}},
+                  tmp_path / "a", bootstrap=20)
+    write_results({"toy": b, "mean": {k: b[k] for k in ("ar@1", "ar@1%", "recall_at_n")}},
+                  tmp_path / "b", bootstrap=20)
+    assert main(["compare", str(tmp_path / "a" / "results.json"),
+                 str(tmp_path / "b" / "results.json"), "--bootstrap", "100"]) == 0
+    out = capsys.readouterr().out
+    d = paired_difference({"toy": a}, {"toy": b}, bootstrap=100)["toy"]
+    assert f"toy - {tmp_path / 'b' / 'results.json'} | {d['ar@1']:.1f} [{d['ar@1_ci'][0]:.1f}, " in out
+    q2 = [dict(list(x.items())[:-1]) for x in q]
+    c = evaluate_descriptors(db, q2, dd, [x[:-1] for x in qd])
+    write_methods({"A": a, "C": c}, tmp_path / "c", "toy", bootstrap=None)
+    assert main(["compare", str(tmp_path / "c" / "results.json"), str(tmp_path / "c" / "results.json"),
+                 "--method-a", "A", "--method-b", "C"]) == 2
+    err = capsys.readouterr().err
+    assert "results.json:A' and '" in err and "results.json:C' were evaluated on different" in err

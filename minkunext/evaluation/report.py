@@ -133,12 +133,18 @@ def methods_markdown(methods: Dict[str, dict], area: str,
         lines.append(f"| {name} | {_cell(r, 'ar@1')} | {_cell(r, 'ar@1%')} | "
                      f"{_cell(r, 'recall_at_n', n5)} | {_cell(r, 'recall_at_n', -1)} |")
     if paired:
-        lines += ["", "| paired difference, same queries | AR@1 | AR@1% | R@5 | R@25 |",
-                  "| --- | --- | --- | --- | --- |"]
-        for d in paired:
-            n5 = min(4, len(d["recall_at_n"]) - 1)
-            lines.append(f"| {d['a']} - {d['b']} | {_cell(d, 'ar@1')} | {_cell(d, 'ar@1%')} | "
-                         f"{_cell(d, 'recall_at_n', n5)} | {_cell(d, 'recall_at_n', -1)} |")
+        lines += ["", paired_markdown(paired).rstrip("\n")]
+    return "\n".join(lines) + "\n"
+
+
+def paired_markdown(paired: List[dict]) -> str:
+    """A Markdown table of paired differences (``a`` minus ``b``, each with its interval)."""
+    lines = ["| paired difference, same queries | AR@1 | AR@1% | R@5 | R@25 |",
+             "| --- | --- | --- | --- | --- |"]
+    for d in paired:
+        n5 = min(4, len(d["recall_at_n"]) - 1)
+        lines.append(f"| {d['a']} - {d['b']} | {_cell(d, 'ar@1')} | {_cell(d, 'ar@1%')} | "
+                     f"{_cell(d, 'recall_at_n', n5)} | {_cell(d, 'recall_at_n', -1)} |")
     return "\n".join(lines) + "\n"
 
 
