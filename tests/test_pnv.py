@@ -243,6 +243,9 @@ def test_layout_bad_input(tmp_path):
     (tmp_path / "c.csv").write_text("timestamp,northing\n1,2\n")
     with pytest.raises(ValueError, match=r"c.csv: missing column\(s\) \['easting'\]"):
         read_locations(tmp_path / "c.csv")
+    (tmp_path / "e.csv").write_text("timestamp,northing,easting\n1,2,3\n5,2,3\n1,4,5\n")
+    with pytest.raises(ValueError, match="e.csv: row 4: timestamp 1 repeats row 2"):
+        read_locations(tmp_path / "e.csv")
     (tmp_path / "d.csv").write_text("timestamp,northing,easting\n1,2,abc\n")
     with pytest.raises(ValueError, match="d.csv: row 2"):
         read_locations(tmp_path / "d.csv")

@@ -50,6 +50,7 @@ def read_locations(path: PathLike) -> Locations:
         raise ValueError(f"{path}: missing column(s) {missing} in header {rows[0]}")
     it, inn, ie = (header.index(c) for c in ("timestamp", "northing", "easting"))
     ts, north, east = [], [], []
+    seen: dict = {}
     for line, row in enumerate(rows[1:], start=2):
         if not row:
             continue
@@ -61,6 +62,10 @@ def read_locations(path: PathLike) -> Locations:
                              f"numeric positions, got {row}") from None
         if not (np.isfinite(n) and np.isfinite(e)):
             raise ValueError(f"{path}: row {line}: non-finite position {row}")
+        if stamp in seen:
+            raise ValueError(f"{path}: row {line}: timestamp {stamp} repeats row {seen[stamp]} "
+                             "(each row names its own submap file)")
+        seen[stamp] = line
         ts.append(stamp)
         north.append(n)
         east.append(e)
