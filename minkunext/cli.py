@@ -143,7 +143,8 @@ def _print_synth_stats(st: dict) -> None:
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
     from .data.frame import SubmapFrame
-    from .data.submaps import SubmapOptions, prepare_run
+    from .data.prepare import prepare_run
+    from .data.submaps import SubmapOptions
     opts = SubmapOptions(length=args.length, spacing=args.spacing,
                          frame=SubmapFrame(crop=args.crop, scale=_scale_arg(args.scale)))
     r = prepare_run(args.scans, args.poses, args.out, args.run, options=opts, kitti=args.kitti,
