@@ -9,7 +9,8 @@ from minkunext.data.pnv import read_locations, read_submap
 from minkunext.data.readers import read_points, read_pose_csv
 from minkunext.data.frame import SubmapFrame
 from minkunext.data.submaps import (KITTI_CAM_TO_ZUP, KITTI_VELO_TO_CAM, SubmapOptions,
-                                    build_submaps, prepare_run, record_path, trajectory_distance)
+                                    build_submaps, record_path, trajectory_distance)
+from minkunext.data.prepare import prepare_run
 
 from test_preprocess import assert_valid_submap, street_scan
 
@@ -169,13 +170,12 @@ def test_cli_prepare_end_to_end(tmp_path, rng, capsys):
     out = capsys.readouterr().out
     assert "no-return points at (0, 0, 0)" in out and "2 submaps" in out
     # a submap changed after it was written (still a valid submap): its checksum tells, rebuilt
-    from minkunext.data.submaps import prepare_run as prep
     sub = tmp_path / "o" / "r" / "pointcloud_20m"
     first = sorted(sub.glob("*.bin"))[0]
     good = first.read_bytes()
     first.write_bytes(good[24:] + good[:24])  # rows rotated: same size, same values
-    r = prep(scan_dir, poses, tmp_path / "o", "r", progress=False,
-             options=SubmapOptions(length=6.0, spacing=4.0))
+    r = prepare_run(scan_dir, poses, tmp_path / "o", "r", progress=False,
+                    options=SubmapOptions(length=6.0, spacing=4.0))
     assert r["changed"] == 1 and first.read_bytes() == good
     assert main(args + ["--crop", "20"]) == 2
     assert "other options (options.frame.crop: 25.0 -> 20.0)" in capsys.readouterr().err
