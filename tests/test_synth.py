@@ -171,3 +171,16 @@ def test_cli_sensor_selection(mixed, tiny, capsys):
     assert main(["train", "--root", str(root), "--sensor", "spinning", "--out",
                  str(root / "t")]) == 2
     assert "--sensor: selects the runs of --areas" in capsys.readouterr().err
+
+
+def test_moving_objects_move_along_streets_at_their_speed():
+    from minkunext.data.synth.town import moving_objects
+    town = make_town(1, 2)
+    a, b = moving_objects(town, 0, 10.0, 1), moving_objects(town, 0, 10.5, 1)
+    assert [o.centre for o in a] == [o.centre for o in moving_objects(town, 0, 10.0, 1)]
+    assert [o.centre for o in a] != [o.centre for o in moving_objects(town, 1, 10.0, 1)]
+    for k, (p, q) in enumerate(zip(a, b)):
+        d = np.subtract(q.centre, p.centre)
+        step = np.abs(d[:2]).max()
+        lo, hi = (0.4, 0.8) if k % 3 == 0 else (2.0, 5.0)  # pedestrians 0.8-1.6, cars 4-10 m/s
+        assert (np.count_nonzero(d) == 1 and lo - 1e-9 <= step <= hi + 1e-9) or step > town.size / 2

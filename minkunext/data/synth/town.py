@@ -7,6 +7,7 @@ Geometry is a list of axis-aligned or z-axis solids turned into one triangle sou
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import List, Tuple
 
 import numpy as np
@@ -182,20 +183,31 @@ def run_objects(town: TownLayout, run: int, seed: int = 0, change: float = 1.0) 
 
 def moving_objects(town: TownLayout, run: int, t: float, seed: int = 0, count: int = 12) -> List[Box]:
     """Vehicles and pedestrians of a run at time ``t`` (seconds): boxes moving along streets."""
-    rng = np.random.default_rng([seed, run, 11])
-    lines = town.street_lines()
     out = []
-    for k in range(count):
-        pedestrian = k % 3 == 0
-        line = float(rng.choice(lines))
-        speed = float(rng.uniform(0.8, 1.6) if pedestrian else rng.uniform(4, 10))
-        start = float(rng.uniform(0, town.size))
-        lane = float(rng.choice([-1, 1]) * (town.road / 2 - 1.5 if pedestrian else 1.8))
-        s = (start + speed * t * rng.choice([-1, 1])) % town.size
-        along_x = bool(rng.random() < 0.5)
+    for pedestrian, line, speed, start, lane, sign, along_x in _traffic(
+            float(town.size), float(town.block), float(town.road), run, seed, count):
+        s = (start + speed * t * sign) % town.size
         x, y = (s, line + lane) if along_x else (line + lane, s)
         if pedestrian:
             out.append(Box((x, y, 0.85), (0.5, 0.5, 1.7)))
         else:
             out.append(Box((x, y, 0.8), (4.5, 1.9, 1.6) if along_x else (1.9, 4.5, 1.6)))
     return out
+
+
+@lru_cache(maxsize=64)
+def _traffic(size: float, block: float, road: float, run: int, seed: int, count: int) -> tuple:
+    """The moving objects' parameters of a run (drawn once, not once per scan)."""
+    rng = np.random.default_rng([seed, run, 11])
+    lines = TownLayout(size=size, block=block, road=road).street_lines()
+    out = []
+    for k in range(count):
+        pedestrian = k % 3 == 0
+        line = float(rng.choice(lines))
+        speed = float(rng.uniform(0.8, 1.6) if pedestrian else rng.uniform(4, 10))
+        start = float(rng.uniform(0, size))
+        lane = float(rng.choice([-1, 1]) * (road / 2 - 1.5 if pedestrian else 1.8))
+        sign = int(rng.choice([-1, 1]))
+        along_x = bool(rng.random() < 0.5)
+        out.append((pedestrian, line, speed, start, lane, sign, along_x))
+    return tuple(out)
