@@ -89,7 +89,10 @@ def test_frame_roundtrip_and_bad_parameters():
         SubmapFrame.from_dict({"radius": 3})
     for bad, msg in (({"crop": 0}, "crop"), ({"crop": -5.0}, "crop"), ({"scale": "far"}, "scale"),
                      ({"crop": None}, "scale: 'crop' needs"), ({"scale": np.inf}, "scale"),
-                     ({"num_points": 0}, "num_points"), ({"ground_band": -1.0}, "ground_band")):
+                     ({"num_points": 0}, "num_points"), ({"num_points": 10.5}, "num_points"),
+                     ({"ground_band": -1.0}, "ground_band"),
+                     ({"remove_ground": "no"}, "remove_ground"),
+                     ({"seed": -1}, "seed"), ({"crop": "25"}, "crop")):
         with pytest.raises(ValueError, match=msg):
             SubmapFrame(**bad)
 

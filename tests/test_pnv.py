@@ -336,7 +336,8 @@ def test_refined_protocol_uses_12_5_m_for_every_area_oxford_included(tmp_path):
     ox, un, re = (5736500.0, 621500.0), (363000.0, 142000.0), (360000.0, 144000.0)
 
     def pair(base, d):  # two runs: a place, and the same place d metres east (plus a far one)
-        return [[base, (base[0], base[1] + 500)], [(base[0], base[1] + d), (base[0], base[1] + 900)]]
+        n, e = base
+        return [[base, (n, e + 500)], [(n, e + d), (n, e + 900)]]
     _training_csvs(tmp_path, "oxford", pair(ox, 11.0) + [[ox]])  # the last run is dropped
     _training_csvs(tmp_path, "university", pair(un, 12.0))
     _training_csvs(tmp_path, "residential", pair(re, 13.0))
@@ -345,11 +346,13 @@ def test_refined_protocol_uses_12_5_m_for_every_area_oxford_included(tmp_path):
     # 11 m (Oxford) and 12 m (University) are positives; 13 m is not
     assert [refined.positives(i).tolist() for i in range(12)] == [
         [2], [], [0], [], [6], [], [4], [], [], [], [], []]
-    assert refined.paths[0].startswith("oxford/") and refined.paths[4].startswith("inhouse_datasets/university_run1/")
+    assert refined.paths[0].startswith("oxford/")
+    assert refined.paths[4].startswith("inhouse_datasets/university_run1/")
     baseline = build_training_tuples(tmp_path, "baseline")
     assert len(baseline) == 4 and baseline.positives(0).tolist() == []  # 11 m > 10 m
     # non-negatives within 50 m in both
-    assert refined.non_negatives(8).tolist() == [8, 10] and baseline.non_negatives(0).tolist() == [0, 2]
+    assert refined.non_negatives(8).tolist() == [8, 10]
+    assert baseline.non_negatives(0).tolist() == [0, 2]
 
 
 def test_area_json_io_lives_with_the_areas(tmp_path):
@@ -362,7 +365,8 @@ def test_area_json_io_lives_with_the_areas(tmp_path):
     assert get_area(str(tmp_path / "toy" / "area.json")) == area == find_area(tmp_path, "toy")
     assert find_area(tmp_path, "nothing") is None
     (tmp_path / "bad.json").write_text('{"name": "x", "colour": 3}')
-    with pytest.raises(ValueError, match=r"bad.json: not an area definition \(unknown field\(s\) \['colour'\]\)"):
+    with pytest.raises(ValueError, match=r"bad.json: not an area definition "
+                                         r"\(unknown field\(s\) \['colour'\]\)"):
         load_area(tmp_path / "bad.json")
     # the benchmark package does not pull in the simulator (no cycle)
     code = ("import sys, minkunext.data.pnv as p; p.get_area('oxford'); "

@@ -218,12 +218,14 @@ def test_pose_readers(tmp_path):
     (tmp_path / "p.csv").write_text("timestamp,x,y,yaw\n0,1,2,0\n1,3,4,1.5707963\n")
     t, P = read_pose_csv(tmp_path / "p.csv")
     assert np.array_equal(t, [0, 1])
-    assert np.allclose(P[1, :2, 3], [3, 4]) and np.allclose(P[1, :2, :2], [[0, -1], [1, 0]], atol=1e-6)
+    assert np.allclose(P[1, :2, 3], [3, 4])
+    assert np.allclose(P[1, :2, :2], [[0, -1], [1, 0]], atol=1e-6)
 
 
 BAD_POSES = {
     "missing_col.csv": ("timestamp,x\n0,1\n", r"missing column\(s\) \['y'\]"),
-    "dup_time.csv": ("timestamp,x,y\n0,0,0\n1,1,0\n1,2,0\n", r"timestamp 1.0 appears 2 times \(lines \[3, 4\]\)"),
+    "dup_time.csv": ("timestamp,x,y\n0,0,0\n1,1,0\n1,2,0\n",
+                     r"timestamp 1.0 appears 2 times \(lines \[3, 4\]\)"),
     "dup_frame.csv": ("frame,time," + ",".join(f"r{i}{j}" for i in range(3) for j in range(4))
                       + "\n" + "5,0.0,1,0,0,0,0,1,0,0,0,0,1,0\n5,0.1,1,0,0,1,0,1,0,0,0,0,1,0\n",
                       "frame 5 appears 2 times"),

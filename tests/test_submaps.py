@@ -140,7 +140,8 @@ def test_prepare_run_takes_poses_by_frame_number(tmp_path, rng):
         prepare_run(scan_dir, poses, tmp_path / "out", "r", options=opts, progress=False)
     # as many poses as scans, but rows are not the frames the scans are named by: refused
     few = _pose_csv(tmp_path / "few.csv", [0, 2, 4, 6, 8, 10, 12, 14, 16, 18])
-    with pytest.raises(ValueError, match="000004.bin: named frame 4 but would take the pose of frame 2"):
+    with pytest.raises(ValueError, match="000004.bin: named frame 4 but would take the pose of "
+                                         "frame 2"):
         prepare_run(scan_dir, few, tmp_path / "out", "r", options=opts, progress=False)
     r = prepare_run(scan_dir, poses, tmp_path / "out", "r", options=opts, frames_from_names=True,
                     progress=False, subdir="sub", csv_name="loc.csv")
@@ -164,7 +165,8 @@ def test_cli_prepare_end_to_end(tmp_path, rng, capsys):
         pts = np.c_[cloud - [f, 0, 0], np.ones(len(cloud))].astype(np.float32)
         pts[:50, :3] = 0  # no-returns
         pts.tofile(scan_dir / f"{f:06d}.bin")
-    args = ["prepare", "--scans", str(scan_dir), "--poses", str(poses), "--out", str(tmp_path / "o"),
+    args = ["prepare", "--scans", str(scan_dir), "--poses", str(poses), "--out",
+            str(tmp_path / "o"),
             "--run", "r", "--length", "6", "--spacing", "4"]
     assert main(args) == 0
     out = capsys.readouterr().out
@@ -198,7 +200,8 @@ def test_builder_on_real_kitti(tmp_path):
     # 2 m submaps every 1 m of the 2.9 m driven, named by their middle frame; northing is the
     # camera's forward axis (KITTI z), easting its x: driving forward is +northing
     assert loc.timestamps == ["1", "3"]
-    assert np.allclose(loc.northing, poses[[1, 3], 2, 3]) and np.allclose(loc.easting, poses[[1, 3], 0, 3])
+    assert np.allclose(loc.northing, poses[[1, 3], 2, 3])
+    assert np.allclose(loc.easting, poses[[1, 3], 0, 3])
     assert np.all(np.diff(loc.northing) > 0.5)
     for t in loc.timestamps:
         assert_valid_submap(read_submap(tmp_path / "kitti00" / "pointcloud_submaps" / f"{t}.bin"))

@@ -36,18 +36,27 @@ class SubmapFrame:
     def __post_init__(self) -> None:
         if self.crop is not None and not (isinstance(self.crop, (int, float))
                                           and np.isfinite(self.crop) and self.crop > 0):
-            raise ValueError(f"crop: expected a positive number of metres or None, got {self.crop!r}")
+            raise ValueError(f"crop: expected a positive number of metres or None, got "
+                             f"{self.crop!r}")
         if isinstance(self.scale, str):
             if self.scale not in SCALE_RULES:
-                raise ValueError(f"scale: expected one of {SCALE_RULES} or metres, got {self.scale!r}")
+                raise ValueError(f"scale: expected one of {SCALE_RULES} or metres, got "
+                                 f"{self.scale!r}")
             if self.scale == "crop" and self.crop is None:
                 raise ValueError("scale: 'crop' needs a crop radius (or give scale in metres)")
         elif not (isinstance(self.scale, (int, float)) and np.isfinite(self.scale)
                   and self.scale > 0):
             raise ValueError(f"scale: expected a positive number of metres, got {self.scale!r}")
-        if not (isinstance(self.num_points, (int, np.integer)) and self.num_points > 0):
+        if isinstance(self.num_points, bool) or not (isinstance(self.num_points, (int, np.integer))
+                                                     and self.num_points > 0):
             raise ValueError(f"num_points: expected a positive integer, got {self.num_points!r}")
-        if not (np.isfinite(self.ground_band) and self.ground_band > 0):
+        if not isinstance(self.remove_ground, (bool, np.bool_)):
+            raise ValueError(f"remove_ground: expected true or false, got {self.remove_ground!r}")
+        if (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
+                or self.seed < 0):
+            raise ValueError(f"seed: expected an integer >= 0, got {self.seed!r}")
+        if not (isinstance(self.ground_band, (int, float)) and np.isfinite(self.ground_band)
+                and self.ground_band > 0):
             raise ValueError(f"ground_band: expected a positive number, got {self.ground_band!r}")
 
     @property

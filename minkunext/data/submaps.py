@@ -106,7 +106,8 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
     stamps = [str(t) for t in (timestamps if timestamps is not None else range(len(scans)))]
     dup = _first_duplicate(stamps)
     if dup is not None:
-        raise ValueError(f"timestamps: {dup!r} appears more than once (submap names must be unique)")
+        raise ValueError(f"timestamps: {dup!r} appears more than once (submap names must be "
+                         "unique)")
     calib = np.eye(4) if sensor_to_world is None else np.asarray(sensor_to_world, float)
     fix = np.eye(4) if world_fix is None else np.asarray(world_fix, float)
     world = fix[None] @ poses @ calib[None]
