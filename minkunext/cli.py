@@ -168,7 +168,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     from .data.pnv.tuples import area_training_tuples
     from .evaluation.difficulty import difficulty_report
-    from .data.synth.generate import find_area, generate_town
+    from .data.pnv.areas import find_area
+    from .data.synth.generate import generate_town
     from .evaluation.benchmark import evaluate_area
     from .evaluation.report import write_methods
     from .models import create_model, load_pretrained
