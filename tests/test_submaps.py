@@ -108,6 +108,10 @@ def test_builder_resumes_after_a_kill_and_checks_files(tmp_path, rng):
     build_submaps([src(i) for i in range(30)], straight(30), tmp_path, "run", options=other,
                   progress=False, rebuild=True)
     assert not np.array_equal(before, read_submap(folder / "3.bin", 1024))
+    calls.clear()  # rebuild=True with the recorded options resumes (the synthetic town's mode)
+    build_submaps([src(i) for i in range(30)], straight(30), tmp_path, "run", options=other,
+                  progress=False, rebuild=True)
+    assert calls == []
     rec = json.loads(record_path(tmp_path / "run", "pointcloud_submaps").read_text())
     assert rec["options"]["frame"]["crop"] == 30.0
     # submaps of unknown origin (no record) are not silently reused
