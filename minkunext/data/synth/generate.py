@@ -148,7 +148,7 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
                                 timestamps=stamps, options=opts, sensor_to_world=calib,
                                 csv_name=csv_name, subdir=subdir, skip_bad=True,
                                 progress=progress, reported_positions=reported,
-                                prevoxel=0.05, memo=memo)
+                                prevoxel=0.05, memo=memo, rebuild=True)  # same options: resume
             record_digests(folder, [f"{t}.bin" for t in loc.timestamps], sums)
             stats[f"{key}_submaps"] += len(loc)
         stats["prep_s"] += time.perf_counter() - t1
