@@ -385,14 +385,17 @@ def _cmd_index(args: argparse.Namespace) -> int:
             raise ValueError(f"--out {out}: already holds a map; --add to add to it, or choose "
                              "another folder")
         existing = PlaceMap.load(out)
-    if bool(args.runs) == bool(args.scans):
-        raise ValueError("give run folders (benchmark layout) or --scans with --poses, not both")
+    if sum(map(bool, (args.runs, args.scans, args.bag))) != 1:
+        raise ValueError("give run folders (benchmark layout), --scans with --poses, or --bag "
+                         "(one of them)")
     opts = IndexOptions(kind=args.kind, nlist=args.nlist, nprobe=args.nprobe, rerank=args.rerank)
     model, ckpt = _map_model(args, existing.meta if existing else None)
     if existing is not None:
         check_model(existing, model)  # before any work
     frame = read_frame(args.frame) if args.frame else None
-    if args.scans:
+    if args.bag:
+        new, skipped = _map_from_bag(args, model, ckpt, frame, opts)
+    elif args.scans:
         from .data.submaps import SubmapOptions
         poses, scans = _scans_and_poses(args)
         fr = frame or SubmapFrame(crop=args.crop, scale=_scale_arg(args.scale))
@@ -401,6 +404,10 @@ def _cmd_index(args: argparse.Namespace) -> int:
                                                             spacing=args.spacing, frame=fr),
                                       index=opts, batch_size=args.batch_size,
                                       device=args.device, skip_bad=args.skip_bad, progress=True)
+        from .data.anchors import write_run_anchors  # metric scans for localize --refine
+        from .mapping.build import DEFAULT_CSV
+        write_run_anchors(out / "submaps" / args.run, DEFAULT_CSV, [str(i) for i in
+                          range(len(scans))], scans, poses)
     else:
         new, skipped = map_from_runs(model, args.runs, ckpt, args.subdir, args.csv, opts, frame,
                                      batch_size=args.batch_size, device=args.device,
@@ -415,6 +422,30 @@ def _cmd_index(args: argparse.Namespace) -> int:
           f"{d['index']} index" + ("" if d["frame"] else "; no submap frame recorded (raw queries "
                                    "will need --frame)"))
     return 0
+
+
+def _map_from_bag(args: argparse.Namespace, model, ckpt, frame, opts):
+    """``index --bag``: the recording's submaps (poses from --pose-topic, else LiDAR odometry)
+    into ``OUT/submaps/RUN``, with refinement anchors, then the map of that run."""
+    from pathlib import Path
+
+    from .data.frame import SubmapFrame
+    from .data.recording import recording_to_submaps, recording_topics
+    from .data.submaps import SubmapOptions
+    from .mapping.build import DEFAULT_CSV, DEFAULT_SUBDIR, map_from_runs
+    if not args.topic:
+        raise ValueError(f"--bag {args.bag}: --topic is needed (the PointCloud2 topic); the "
+                         f"recording has {recording_topics(args.bag)}")
+    fr = frame or SubmapFrame(crop=args.crop, scale=_scale_arg(args.scale))
+    root = Path(args.out) / "submaps"
+    recording_to_submaps(args.bag, args.topic, root, args.run, pose_topic=args.pose_topic,
+                         options=SubmapOptions(length=args.length, spacing=args.spacing, frame=fr),
+                         pose_frame=args.pose_frame, max_range=args.max_range,
+                         csv_name=DEFAULT_CSV, subdir=DEFAULT_SUBDIR,
+                         skip_bad=args.skip_bad)
+    return map_from_runs(model, [root / args.run], ckpt, index=opts, relative_to=args.out,
+                         batch_size=args.batch_size, device=args.device,
+                         skip_bad=args.skip_bad, progress=True)
 
 
 def _scans_and_poses(args: argparse.Namespace):
@@ -452,6 +483,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         raise ValueError(f"--json {args.json}: is a folder, expected a file path")
     if args.k < 1:
         raise ValueError(f"-k: expected >= 1, got {args.k}")
+    if args.refine and not args.raw:
+        raise ValueError("--refine: needs --raw (metric query scans to register in metres)")
     pm = PlaceMap.load(args.map)
     model, _ = _map_model(args, pm.meta)
     from .cli_checks import input_files
@@ -461,16 +494,26 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     frame = read_frame(args.frame) if args.frame else None
     results, skipped = localize_files(pm, model, files, args.raw, args.k, args.rerank, frame,
                                       args.skip_bad, args.device, args.format)
+    refined = []
+    if args.refine:
+        from .mapping.refine import refine_results
+        refined = refine_results(pm, results, fmt=args.format)
     print(results_table(results))
+    if refined:
+        from .mapping.refine import refinement_line
+        for r, f in zip(results, refined):
+            print(f"{r.query}: {refinement_line(f)}")
     for s in skipped:
         print(f"skipped: {s}")
     if results:
         t = {k: sum(r.timings.get(k, 0.0) for r in results) / len(results)
-             for k in ("preprocess", "embed", "search")}
+             for k in ("preprocess", "embed", "search") + (("refine",) if refined else ())}
         print("mean per query: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in t.items()))
     if args.json:
         doc = {"map": str(args.map), "model": pm.meta["model"]["name"], "k": args.k,
-               "queries": [r.to_dict() for r in results], "skipped": skipped}
+               "queries": [dict(r.to_dict(), **({"refined": f.to_dict()} if f else {}))
+                           for r, f in zip(results, refined or [None] * len(results))],
+               "skipped": skipped}
         atomic_write_bytes(args.json, (json.dumps(doc, indent=1) + "\n").encode())
         print(f"wrote {args.json}")
     return 0
@@ -621,6 +664,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--add", action="store_true", help="add to the map already in --out")
     p.add_argument("--scans", help="instead of run folders: a folder of raw metric scans")
     p.add_argument("--poses", help="with --scans: KITTI pose file or pose CSV, one per scan")
+    p.add_argument("--bag", help="instead: a ROS1 .bag, ROS2 bag folder, .mcap or .db3 recording")
+    p.add_argument("--topic", help="with --bag: the sensor_msgs/PointCloud2 topic")
+    p.add_argument("--pose-topic", help="with --bag: PoseStamped / Odometry topic (default: poses "
+                   "from LiDAR odometry, KISS-ICP) or a /tf topic with --pose-frame")
+    p.add_argument("--pose-frame", help="with a /tf pose topic: the child frame to follow")
+    p.add_argument("--max-range", type=positive_float, default=100.0,
+                   help="with --bag and no pose topic: the odometry's range (m)")
     p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")
     p.add_argument("--run", default="run", help="with --scans: name of the run in the map")
     p.add_argument("--length", type=positive_float, default=20.0)
@@ -660,6 +710,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="default: the map's model")
     _device_argument(p)
     p.add_argument("--skip-bad", action="store_true", help="skip unreadable query files")
+    p.add_argument("--refine", action="store_true", help="6-DoF pose of each raw query: GICP "
+                   "against its matches' anchor scans, next match when one fails")
     p.set_defaults(func=_cmd_localize)
     return ap
 
