@@ -430,7 +430,7 @@ def _map_from_bag(args: argparse.Namespace, model, ckpt, frame, opts):
     from pathlib import Path
 
     from .data.frame import SubmapFrame
-    from .data.recording import recording_to_submaps, recording_topics
+    from .data.recording import read_transform, recording_to_submaps, recording_topics
     from .data.submaps import SubmapOptions
     from .mapping.build import DEFAULT_CSV, DEFAULT_SUBDIR, map_from_runs
     if not args.topic:
@@ -441,6 +441,8 @@ def _map_from_bag(args: argparse.Namespace, model, ckpt, frame, opts):
     recording_to_submaps(args.bag, args.topic, root, args.run, pose_topic=args.pose_topic,
                          options=SubmapOptions(length=args.length, spacing=args.spacing, frame=fr),
                          pose_frame=args.pose_frame, max_range=args.max_range,
+                         sensor_to_body=read_transform(args.extrinsics) if args.extrinsics
+                         else None,
                          csv_name=DEFAULT_CSV, subdir=DEFAULT_SUBDIR,
                          skip_bad=args.skip_bad)
     return map_from_runs(model, [root / args.run], ckpt, index=opts, relative_to=args.out,
@@ -669,6 +671,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-topic", help="with --bag: PoseStamped / Odometry topic (default: poses "
                    "from LiDAR odometry, KISS-ICP) or a /tf topic with --pose-frame")
     p.add_argument("--pose-frame", help="with a /tf pose topic: the child frame to follow")
+    p.add_argument("--extrinsics", help="with --pose-topic: LiDAR-to-pose-frame 4x4 (or 3x4) "
+                   "transform, a text file")
     p.add_argument("--max-range", type=positive_float, default=100.0,
                    help="with --bag and no pose topic: the odometry's range (m)")
     p.add_argument("--kitti", action="store_true", help="KITTI camera-frame poses, Velodyne scans")

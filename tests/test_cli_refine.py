@@ -76,6 +76,11 @@ def test_bag_and_refine_bad_input(tmp_path, capsys):
     assert main(["index", "--bag", str(bag), "--topic", "/points", "--pose-topic", "/pose",
                  "--out", str(out), "--model", "scan_context", "--length", "6",
                  "--spacing", "3"]) == 0
+    (tmp_path / "ext.txt").write_text("1 0 0\n0 1 0\n")
+    assert main(["index", "--bag", str(bag), "--topic", "/points", "--pose-topic", "/pose",
+                 "--extrinsics", str(tmp_path / "ext.txt"), "--out", str(tmp_path / "m2"),
+                 "--model", "scan_context"]) == 2
+    assert "ext.txt: expected 16 numbers" in capsys.readouterr().err
     q = tmp_path / "q.npy"
     np.save(q, scan_from(scene, yaw_pose(2.0, 0, 0, 1.7), 30.0))
     capsys.readouterr()

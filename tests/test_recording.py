@@ -352,3 +352,40 @@ def test_real_kitti_scans_through_a_bag_and_odometry(tmp_path):
     rel = np.stack([np.linalg.inv(gt[0]) @ gt[f] for f in frames])
     err = np.linalg.norm(est[:, :3, 3] - rel[:, :3, 3], axis=1)
     assert np.linalg.norm(rel[-1, :3, 3]) > 3.0 and err.max() < 0.1, err  # measured 0.058 m over 3.6 m
+
+
+def test_read_transform_and_sensor_to_body(tmp_path):
+    from minkunext.data.recording import read_transform
+    m = yaw_pose(0.2, -0.1, 0.3, z=1.5)
+    (tmp_path / "t.txt").write_text("\n".join(" ".join(map(str, r)) for r in m[:3]))
+    np.testing.assert_allclose(read_transform(tmp_path / "t.txt"), m)
+    (tmp_path / "bad.txt").write_text("1 0 0 0\n0 2 0 0\n0 0 1 0\n0 0 0 1\n")
+    with pytest.raises(ValueError, match="bad.txt: not a rigid transform"):
+        read_transform(tmp_path / "bad.txt")
+    (tmp_path / "short.txt").write_text("1 2 3\n")
+    with pytest.raises(ValueError, match="short.txt: expected 16 numbers"):
+        read_transform(tmp_path / "short.txt")
+    with pytest.raises(FileNotFoundError, match="none.txt"):
+        read_transform(tmp_path / "none.txt")
+
+
+def test_recording_to_submaps_with_lidar_to_body_extrinsics(tmp_path):
+    from minkunext.data.anchors import read_anchors
+    from minkunext.data.recording import recording_to_submaps
+    from minkunext.data.submaps import SubmapOptions
+    ts = _types(True)
+    gt, scans = _drive(n=16)  # LiDAR poses
+    calib = yaw_pose(1.2, 0.0, np.pi / 2, z=0.8)  # LiDAR -> body: turned and mounted forward
+    body = gt @ np.linalg.inv(calib)
+    times = [5.0 + 0.1 * i for i in range(len(scans))]
+    clouds = [(t, _cloud(ts, t, np.c_[s, np.zeros(len(s))].astype(np.float32), PADDED))
+              for t, s in zip(times, scans)]
+    bag = write_bag(tmp_path / "x.bag", "ros1", clouds, list(zip(times, body)))
+    loc = recording_to_submaps(bag, "/points", tmp_path / "out", "r", pose_topic="/pose",
+                               options=SubmapOptions(length=6.0, spacing=3.0, min_scan_points=50),
+                               sensor_to_body=calib, progress=False)
+    stamps = [f"{int(round(t * 1e6))}" for t in times]
+    for s, (_, pose) in read_anchors(tmp_path / "out" / "r").items():
+        np.testing.assert_allclose(pose, gt[stamps.index(s)], atol=1e-6)
+    idx = [stamps.index(s) for s in loc.timestamps]
+    np.testing.assert_allclose(loc.easting, gt[idx, 0, 3], atol=1e-6)

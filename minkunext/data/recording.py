@@ -269,6 +269,28 @@ def read_pose_topic(path: PathLike, topic: str, child_frame: Optional[str] = Non
     return np.asarray(times)[order], np.asarray(poses)[order]
 
 
+def read_transform(path: PathLike) -> np.ndarray:
+    """A 4x4 rigid transform from a text file (16 numbers, or 12: a 3x4 [R|t]), e.g. the
+    LiDAR-to-body extrinsics of a recording."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: transform file not found")
+    try:
+        v = np.loadtxt(path, ndmin=1).ravel()
+    except ValueError as e:
+        raise ValueError(f"{path}: non-numeric transform ({e})") from None
+    if v.size not in (12, 16):
+        raise ValueError(f"{path}: expected 16 numbers (4x4) or 12 (3x4), got {v.size}")
+    m = np.eye(4)
+    m[: v.size // 4] = v.reshape(-1, 4)
+    r = m[:3, :3]
+    if (not np.isfinite(m).all() or not np.allclose(m[3], [0, 0, 0, 1])
+            or not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0):
+        raise ValueError(f"{path}: not a rigid transform (rotation must be orthonormal, "
+                         "last row 0 0 0 1)")
+    return m
+
+
 def interpolate_poses(query: np.ndarray, times: np.ndarray, poses: np.ndarray,
                       max_gap: float = 0.5) -> Tuple[np.ndarray, np.ndarray]:
     """Poses at ``query`` times (linear in translation, slerp in rotation) and a mask of the
