@@ -2,13 +2,17 @@
 and training throughput (clouds/s, forward + backward) of the full-size MinkUNeXt and the demo
 preset's network, each beside the machine's dense GEMM rate measured in the same run.
 
-Every configuration runs in its own process so the peak (RSS high-water mark on the CPU,
-``torch.cuda.max_memory_allocated`` on CUDA) is its own.
+Every configuration runs in its own process so the peak is its own. On CUDA the peak is
+``torch.cuda.max_memory_allocated``. On the CPU two figures: the RSS high-water mark (what the OS
+saw, which includes glibc heap fragmentation) and the peak of memory in use by malloc, sampled
+after every layer's forward and every loss evaluation (glibc ``mallinfo2``: in-use heap blocks +
+mmapped blocks): the live memory the step needs.
 Run: python benchmarks/training.py [--memory] [--throughput] [--device cuda] [--amp bf16]
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import subprocess
 import sys
@@ -41,6 +45,28 @@ def _peak_mb(device: torch.device) -> float:
     return float("nan")
 
 
+class _LivePeak:
+    """Peak of glibc's in-use bytes, sampled by ``sample()`` (0 where mallinfo2 is missing)."""
+
+    class _Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                                                   "usmblks", "fsmblks", "uordblks", "fordblks",
+                                                   "keepcost")]
+
+    def __init__(self) -> None:
+        self.peak = 0
+        try:
+            self._f = ctypes.CDLL("libc.so.6").mallinfo2
+            self._f.restype = self._Info
+        except (OSError, AttributeError):
+            self._f = None
+
+    def sample(self, *_args) -> None:
+        if self._f is not None:
+            m = self._f()
+            self.peak = max(self.peak, m.uordblks + m.hblkhd)
+
+
 def run_one(spec: dict) -> dict:
     """One configuration, in this process: build clouds, take ``steps`` multistaged steps."""
     from minkunext.data.toy import street_batch
@@ -48,18 +74,28 @@ def run_one(spec: dict) -> dict:
     from minkunext.runtime import tune_cpu_allocator
     from minkunext.sparse import quantize
     from minkunext.training import TruncatedSmoothAP, multistaged_step
-    from minkunext.training.data import to_sparse
+    from minkunext.training.data import compact_coords, to_sparse
     from minkunext.training.multistage import split
-    tune_cpu_allocator()
+    if spec.get("tune", True):
+        tune_cpu_allocator()
     device = torch.device(spec["device"])
     torch.manual_seed(0)
     model = create_model("minkunext", **spec["model"]).to(device).train()
+    live = _LivePeak()
+    for m in model.modules():
+        m.register_forward_hook(live.sample)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-4)
     base = street_batch(min(spec["batch"], 64), 4096, seed=1)
-    coords = [quantize(base[i % len(base)] + 0.001 * i, 0.01)[0] for i in range(spec["batch"])]
+    coords = [compact_coords(quantize(base[i % len(base)] + 0.001 * i, 0.01)[0])
+              for i in range(spec["batch"])]
     pos, neg = _pair_masks(spec["batch"])
     amp = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(spec.get("amp"))
-    loss = TruncatedSmoothAP()
+    tsap = TruncatedSmoothAP()
+
+    def loss(*a):
+        out = tsap(*a)
+        live.sample()
+        return out
     times = []
     for _ in range(spec["steps"]):
         parts = split(coords, spec["split"])
@@ -71,7 +107,7 @@ def run_one(spec: dict) -> dict:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
         del chunks
-    return {"peak_mb": _peak_mb(device), "step_s": float(np.median(times)),
+    return {"peak_mb": _peak_mb(device), "live_mb": live.peak / 2 ** 20, "step_s": float(np.median(times)),
             "clouds_per_s": spec["batch"] / float(np.median(times))}
 
 
@@ -88,6 +124,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--amp", choices=["bf16", "fp16"])
     ap.add_argument("--split", type=int, default=32)
+    ap.add_argument("--no-tune", action="store_true",
+                    help="without tune_cpu_allocator (glibc returns freed blocks to the OS)")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
@@ -104,11 +142,16 @@ def main() -> None:
             for batch in (64, 2048):
                 rows[batch] = _in_subprocess(dict(device=args.device, model=EIGHTH, batch=batch,
                                                   split=args.split, steps=1, reuse=reuse,
-                                                  amp=args.amp))
+                                                  amp=args.amp, tune=not args.no_tune))
             ratio = rows[2048]["peak_mb"] / rows[64]["peak_mb"]
-            print(f"  kernel maps {'kept for the batch' if reuse else 'rebuilt per stage':20s}: "
-                  f"batch 64 {rows[64]['peak_mb']:.0f} MB, batch 2048 {rows[2048]['peak_mb']:.0f} MB"
-                  f" = {ratio:.2f}x ({rows[2048]['step_s']:.0f} s a step)")
+            line = (f"  kernel maps {'kept for the batch' if reuse else 'rebuilt per stage':20s}: "
+                    f"peak batch 64 {rows[64]['peak_mb']:.0f} MB, batch 2048 "
+                    f"{rows[2048]['peak_mb']:.0f} MB = {ratio:.2f}x")
+            if args.device == "cpu" and rows[64]["live_mb"] > 0:
+                live = rows[2048]["live_mb"] / rows[64]["live_mb"]
+                line += (f"; in use {rows[64]['live_mb']:.0f} vs {rows[2048]['live_mb']:.0f} MB "
+                         f"= {live:.2f}x")
+            print(line + f" ({rows[2048]['step_s']:.0f} s a step)")
     if args.throughput:
         print("\ntraining throughput (multistaged step: no-grad forward + forward/backward):")
         for name, model, batch, split in (("full-size MinkUNeXt", {}, 32, min(args.split, 16)),

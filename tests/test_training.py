@@ -293,3 +293,16 @@ def test_tuples_with_a_positive_outside_the_non_negatives_are_refused(toy, tmp_p
     bad = TrainingSet.from_lists(ts.paths, ts.timestamps, ts.positions, pos, nn)
     with pytest.raises(ValueError, match="element 3"):
         Trainer(_cfg(), bad, root, tmp_path, progress=False)
+
+
+def test_compact_coords_keeps_values_in_the_narrowest_type():
+    from minkunext.training.data import compact_coords, to_sparse
+    small = torch.tensor([[-100, 0, 99], [5, -7, 3]])
+    mid = torch.tensor([[-40000, 0, 1], [2, 3, 4]])
+    big = torch.tensor([[2 ** 40, 0, 1], [2, 3, 4]])
+    for c, dtype in ((small, torch.int16), (mid, torch.int32), (big, torch.int64)):
+        got = compact_coords(c)
+        assert got.dtype == dtype and torch.equal(got.long(), c)
+    a, b = to_sparse([small, mid], torch.device("cpu")), to_sparse(
+        [compact_coords(small), compact_coords(mid)], torch.device("cpu"))
+    assert b.coords.dtype == torch.long and torch.equal(a.coords, b.coords)

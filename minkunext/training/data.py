@@ -72,13 +72,27 @@ class BatchDataset(torch.utils.data.Dataset):
         batch_no, indices, positions = self.batches[k]
         clouds = prepare_clouds(self.source, indices, positions, self.aug, self.seed, self.epoch,
                                 batch_no)
-        coords = [quantize(c, self.q)[0] for c in clouds]
+        coords = [compact_coords(quantize(c, self.q)[0]) for c in clouds]
         return {"batch_no": batch_no, "coords": coords}
+
+
+def compact_coords(coords: torch.Tensor) -> torch.Tensor:
+    """Integer cells in the narrowest of int16 / int32 / int64 that holds them: a batch of 2048
+    clouds waits for its chunks in a quarter of the int64 memory (and crosses from the loader
+    workers in a quarter of the bytes)."""
+    if coords.numel() == 0:
+        return coords
+    lo, hi = int(coords.min()), int(coords.max())
+    for dtype in (torch.int16, torch.int32):
+        info = torch.iinfo(dtype)
+        if info.min <= lo and hi <= info.max:
+            return coords.to(dtype)
+    return coords
 
 
 def to_sparse(coords: Sequence[torch.Tensor], device: torch.device) -> SparseTensor:
     """A batch SparseTensor (one feature equal to 1 per cell) of quantised clouds."""
-    parts = [torch.cat([torch.full((c.shape[0], 1), b, dtype=torch.long), c], 1)
+    parts = [torch.cat([torch.full((c.shape[0], 1), b, dtype=torch.long), c.long()], 1)
              for b, c in enumerate(coords)]
     cat = torch.cat(parts).to(device, non_blocking=True)
     feats = torch.ones(cat.shape[0], 1, device=device)
