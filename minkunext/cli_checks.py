@@ -11,6 +11,8 @@ import traceback
 from pathlib import Path
 from typing import Iterable, List, Optional, Sequence
 
+from .files import folder_files
+
 _PACKAGE = str(Path(__file__).resolve().parent)
 
 
@@ -95,19 +97,6 @@ def check_outputs(args: argparse.Namespace) -> None:
     """:func:`check_output` on every output path of the command, before it does any work."""
     for attr, flag, folder in OUTPUTS.get(getattr(args, "command", None), []):
         check_output(getattr(args, attr, None), flag, folder)
-
-
-def is_leftover(p: Path) -> bool:
-    """Hidden files and temporary leftovers (``.x.bin.123.tmp``, ``x~``, ``x.part``)."""
-    n = p.name
-    return n.startswith(".") or n.endswith((".tmp", "~", ".part", ".swp"))
-
-
-def folder_files(folder: Path, suffixes: Optional[Sequence[str]] = None) -> List[Path]:
-    """Regular files of ``folder`` sorted by name, without hidden files and temporary leftovers
-    (optionally only those with one of ``suffixes``, lower case)."""
-    return sorted(q for q in Path(folder).iterdir() if q.is_file() and not is_leftover(q)
-                  and (suffixes is None or q.suffix.lower() in suffixes))
 
 
 def input_files(items: Iterable[str], what: str = "input") -> List[Path]:

@@ -17,6 +17,8 @@ from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
+from ..files import folder_files
+
 log = logging.getLogger(__name__)
 
 PathLike = Union[str, os.PathLike]
@@ -278,8 +280,7 @@ def list_scans(folder: PathLike) -> List[Path]:
         raise FileNotFoundError(f"{folder}: scan folder not found")
     if not folder.is_dir():
         raise ValueError(f"{folder}: not a folder of scans")
-    scans = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")
-                   and p.suffix.lower() in SCAN_SUFFIXES)
+    scans = folder_files(folder, SCAN_SUFFIXES)
     if not scans:
         raise FileNotFoundError(f"{folder}: no scan files ({' '.join(SCAN_SUFFIXES)})")
     return scans

@@ -1,0 +1,19 @@
+"""Input files of a folder: regular files without hidden files and temporary leftovers (such as
+the ``.name.XXXX.tmp`` an interrupted atomic write leaves)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Sequence, Union
+
+
+def is_leftover(p: Path) -> bool:
+    """Hidden files and temporary leftovers (``.x.bin.123.tmp``, ``x~``, ``x.part``)."""
+    n = p.name
+    return n.startswith(".") or n.endswith((".tmp", "~", ".part", ".swp"))
+
+
+def folder_files(folder: Union[str, Path], suffixes: Optional[Sequence[str]] = None) -> List[Path]:
+    """Regular files of ``folder`` sorted by name, without hidden files and temporary leftovers
+    (optionally only those with one of ``suffixes``, lower case)."""
+    return sorted(q for q in Path(folder).iterdir() if q.is_file() and not is_leftover(q)
+                  and (suffixes is None or q.suffix.lower() in suffixes))
