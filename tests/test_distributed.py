@@ -104,3 +104,14 @@ def test_two_process_trainer_equals_single_process(tmp_path):
     assert max(float((a[k] - start[k]).abs().max()) for k in weights) > 1e-3  # training moved them
     for k in weights:
         assert torch.allclose(a[k], b[k], atol=1e-5, rtol=1e-4), k
+
+
+def test_local_device_checks_the_request(monkeypatch):
+    from minkunext.training.distributed import local_device
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert local_device(None) == torch.device("cpu")
+    assert local_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        local_device("cuda")
+    with pytest.raises(ValueError, match="not a device"):
+        local_device("gpu0")

@@ -89,9 +89,11 @@ def init_from_env(device: Optional[torch.device] = None) -> DistContext:
 
 
 def local_device(requested: Optional[str]) -> torch.device:
-    """``requested``, or this process's GPU (LOCAL_RANK) when CUDA is available, else the CPU."""
+    """``requested`` (checked as :func:`minkunext.embedding.default_device` checks it), or this
+    process's GPU (LOCAL_RANK) when CUDA is available, else the CPU."""
     if requested:
-        return torch.device(requested)
+        from ..embedding import default_device
+        return default_device(requested)
     if torch.cuda.is_available():
         local = int(os.environ.get("LOCAL_RANK", "0"))
         torch.cuda.set_device(local)
