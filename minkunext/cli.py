@@ -135,10 +135,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _print_synth_stats(st: dict) -> None:
-    print(f"simulated {st['scans']} scans ({st['rays'] / 1e6:.1f} M rays) in {st['sim_s']:.1f} s "
-          f"= {st['scans_per_s']:.1f} scans/s, {st['rays_per_s'] / 1e6:.2f} M rays/s; "
-          f"preprocessing {st['prep_s']:.1f} s; {st['test_submaps']} test + "
-          f"{st['train_submaps']} training submaps")
+    from .demo import synth_stats_line
+    print(synth_stats_line(st))
 
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
@@ -160,77 +158,10 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    import json
-    import time
-    from pathlib import Path
-
-    import torch
-
-    from .data.pnv.tuples import area_training_tuples
-    from .evaluation.difficulty import difficulty_report
-    from .data.pnv.areas import find_area
-    from .data.synth.generate import generate_town
-    from .evaluation.benchmark import evaluate_area
-    from .evaluation.report import write_methods
-    from .models import create_model, load_pretrained
-    from .training.config import config_to_dict, load_config
-    from .training.trainer import Trainer
-    t_start = time.perf_counter()
-    out = Path(args.out)
-    marker = out / "synth" / "generated.json"
-    want = {"preset": args.preset, "seed": args.seed}
-    if marker.is_file() and json.loads(marker.read_text()) == want:
-        area = find_area(out)
-        print(f"using the town already generated in {out} (delete it to regenerate)")
-    else:
-        print(f"[1/4] generating the '{args.preset}' synthetic town (seed {args.seed}) in {out} ...")
-        st = generate_town(out, args.preset, seed=args.seed)
-        _print_synth_stats(st)
-        area = st["area"]
-        marker.write_text(json.dumps(want))
-    diff = difficulty_report(out, area)
-    print(f"[2/4] training-free baseline: a coarse occupancy-grid descriptor gets AR@1 "
-          f"{diff['occupancy_ar@1']:.1f} %; overlap of same-place submaps "
-          f"{diff['same_place_overlap']:.2f} vs 50 m apart {diff['far_overlap']:.2f}")
-    cfg = load_config(args.config, args.set or [])
-    train_dir = out / "train"
-    done = train_dir / "model.pth"
-    prev = train_dir / "config.yaml"
-    ts = area_training_tuples(out, area)
-    same_config = prev.is_file() and load_config(prev) == cfg
-    if done.is_file() and same_config:
-        print(f"[3/4] using the model already trained in {train_dir} (delete it to retrain)")
-        history = json.loads((train_dir / "history.json").read_text())
-    else:
-        print(f"[3/4] training {cfg.model} {cfg.model_options or ''} on {len(ts)} training submaps, "
-              f"{cfg.epochs} epochs (preset '{args.config}') ...")
-        resume = (train_dir / "last.pth").is_file() and same_config
-        summary = Trainer(cfg, ts, out, train_dir, val_areas=[(out, area)]).fit(resume=resume)
-        if summary["status"] == "interrupted":
-            print("training interrupted; run the demo again to continue")
-            return 130
-        history = summary["history"]
-    trained = load_pretrained(done)
-    torch.manual_seed(cfg.seed)
-    untrained = create_model(cfg.model, **cfg.model_options)
-    print("[4/4] evaluating (PointNetVLAD protocol, 25 m) ...")
-    methods = {}
-    for name, model in ((f"{cfg.model} trained ({args.config} preset)", trained),
-                        (f"{cfg.model} untrained (same size)", untrained),
-                        ("Scan Context (training-free)", create_model("scan_context"))):
-        r = evaluate_area(model, out, area, batch_size=16, progress=False)
-        methods[name] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
-    methods["occupancy grid (training-free)"] = {
-        "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
-        "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
-    files = write_methods(methods, out / "results", area.name, extra={
-        "training": {"config": config_to_dict(cfg), "history": history,
-                     "training_submaps": len(ts)},
-        "town": want, "elapsed_s": time.perf_counter() - t_start})
-    print(files["markdown"].read_text())  # with 95 % intervals and paired differences
-    print("wrote " + ", ".join(str(p) for p in files.values())
-          + f" in {time.perf_counter() - t_start:.0f} s")
-    return 0
+    from .demo import run_demo
+    r = run_demo(args.out, preset=args.preset, seed=args.seed, config=args.config,
+                 overrides=args.set or [])
+    return 130 if r["status"] == "interrupted" else 0
 
 
 def _cmd_embed(args: argparse.Namespace) -> int:

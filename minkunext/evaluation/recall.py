@@ -32,8 +32,8 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
     """Recall@1..num_neighbours, AR@1 and AR@1% averaged with equal weight over every (database
     run i, query run j != i) pair that has at least one query with a true neighbour in i;
     queries without a true neighbour are skipped. ``hits`` is the per-(query, pair) table the
-    bootstrap resamples: rank of the first true neighbour (-1: none in the top N) and whether one
-    is within the top 1 %."""
+    bootstrap resamples: rank of the first true neighbour (-1: none in the top N), whether one
+    is within the top 1 % and the top-1 match (index into the database run's sorted keys)."""
     n_runs = len(database_sets)
     if not (len(query_sets) == len(database_descriptors) == len(query_descriptors) == n_runs):
         raise ValueError("evaluate_descriptors: database_sets, query_sets and both descriptor "
@@ -45,7 +45,7 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
     one_percent: List[float] = []
     num_queries = 0
     table: Dict[str, list] = {"queries": [], "pairs": [], "query": [], "pair": [], "rank": [],
-                              "one_percent": []}
+                              "one_percent": [], "top1": []}
     query_row: Dict[str, int] = {}
     for i in range(n_runs):
         db = np.asarray(database_descriptors[i])
@@ -78,6 +78,7 @@ def evaluate_descriptors(database_sets: Sequence[Dict[int, dict]], query_sets: S
                 table["pair"].append(len(table["pairs"]) - 1)
                 table["rank"].append(found[0] if found else -1)
                 table["one_percent"].append(int(in_pct))
+                table["top1"].append(int(row[0]))
             recalls.append(np.cumsum(hits) / len(use) * 100.0)
             one_percent.append(pct / len(use) * 100.0)
             num_queries += len(use)

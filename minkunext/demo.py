@@ -1,0 +1,115 @@
+"""The demo: a synthetic town, a small MinkUNeXt trained on it with the paper's recipe scaled
+down, and its recall beside the untrained network and training-free baselines."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable, Dict, Optional, Sequence, Union
+
+PathLike = Union[str, Path]
+
+
+def synth_stats_line(st: dict) -> str:
+    """One line of a town generation's counts and rates."""
+    return (f"simulated {st['scans']} scans ({st['rays'] / 1e6:.1f} M rays) in {st['sim_s']:.1f} s "
+            f"= {st['scans_per_s']:.1f} scans/s, {st['rays_per_s'] / 1e6:.2f} M rays/s; "
+            f"preprocessing {st['prep_s']:.1f} s; {st['test_submaps']} test + "
+            f"{st['train_submaps']} training submaps")
+
+
+def _town(out: Path, preset: str, seed: int, say: Callable[[str], None]):
+    from .data.pnv.areas import find_area
+    from .data.synth.generate import generate_town
+    marker = out / "synth" / "generated.json"
+    want = {"preset": preset, "seed": seed}
+    if marker.is_file():
+        try:
+            same = json.loads(marker.read_text()) == want
+        except ValueError:
+            same = False
+        area = find_area(out) if same else None
+        if area is not None:
+            say(f"[1/4] using the town already generated in {out} (delete it to regenerate)")
+            return area
+    say(f"[1/4] generating the '{preset}' synthetic town (seed {seed}) in {out} ...")
+    st = generate_town(out, preset, seed=seed)
+    say(synth_stats_line(st))
+    from .atomic import atomic_write_bytes
+    atomic_write_bytes(marker, json.dumps(want).encode())
+    return st["area"]
+
+
+def _trained(out: Path, cfg, config_name: str, ts, area, say: Callable[[str], None]):
+    """(checkpoint path, training history, whether training was interrupted)."""
+    from .training.config import load_config
+    from .training.trainer import Trainer
+    train_dir = out / "train"
+    done, prev, hist = train_dir / "model.pth", train_dir / "config.yaml", train_dir / "history.json"
+    same_config = prev.is_file() and load_config(prev) == cfg
+    if done.is_file() and hist.is_file() and same_config:
+        say(f"[3/4] using the model already trained in {train_dir} (delete it to retrain)")
+        return done, json.loads(hist.read_text()), False
+    say(f"[3/4] training {cfg.model} {cfg.model_options or ''} on {len(ts)} training submaps, "
+        f"{cfg.epochs} epochs (preset '{config_name}') ...")
+    resume = (train_dir / "last.pth").is_file() and same_config
+    summary = Trainer(cfg, ts, out, train_dir, val_areas=[(out, area)]).fit(resume=resume)
+    return done, summary["history"], summary["status"] == "interrupted"
+
+
+def run_demo(out: PathLike = "minkunext-demo", preset: str = "demo", seed: int = 0,
+             config: str = "demo", overrides: Sequence[str] = (),
+             say: Optional[Callable[[str], None]] = print) -> Dict:
+    """Generate (or reuse) the town, train (or reuse) the model, evaluate every method and write
+    ``out/results/`` (results.md, results.json, recall.png, matches.png). Returns
+    ``{"status": "completed" | "interrupted", "methods": ..., "files": ...}``."""
+    import torch
+
+    from .data.pnv import build_evaluation_sets
+    from .data.pnv.tuples import area_training_tuples
+    from .evaluation.benchmark import evaluate_area
+    from .evaluation.difficulty import difficulty_report
+    from .evaluation.match_map import plot_match_map
+    from .evaluation.report import write_methods
+    from .models import create_model, load_pretrained
+    from .training.config import config_to_dict, load_config
+    say = say or (lambda _msg: None)
+    t_start = time.perf_counter()
+    out = Path(out)
+    cfg = load_config(config, list(overrides))  # a bad config fails before any work
+    area = _town(out, preset, seed, say)
+    diff = difficulty_report(out, area)
+    say(f"[2/4] training-free baseline: a coarse occupancy-grid descriptor gets AR@1 "
+        f"{diff['occupancy_ar@1']:.1f} %; overlap of same-place submaps "
+        f"{diff['same_place_overlap']:.2f} vs 50 m apart {diff['far_overlap']:.2f}")
+    ts = area_training_tuples(out, area)
+    checkpoint, history, interrupted = _trained(out, cfg, config, ts, area, say)
+    if interrupted:
+        say("training interrupted; run the demo again to continue")
+        return {"status": "interrupted"}
+    trained = load_pretrained(checkpoint)
+    torch.manual_seed(cfg.seed)
+    untrained = create_model(cfg.model, **cfg.model_options)
+    say("[4/4] evaluating (PointNetVLAD protocol, 25 m) ...")
+    trained_name = f"{cfg.model} trained ({config} preset)"
+    methods: Dict[str, dict] = {}
+    for name, model in ((trained_name, trained), (f"{cfg.model} untrained (same size)", untrained),
+                        ("Scan Context (training-free)", create_model("scan_context"))):
+        r = evaluate_area(model, out, area, batch_size=16, progress=False)
+        methods[name] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
+    methods["occupancy grid (training-free)"] = {
+        "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
+        "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
+    files = write_methods(methods, out / "results", area.name, extra={
+        "training": {"config": config_to_dict(cfg), "history": history,
+                     "training_submaps": len(ts)},
+        "town": {"preset": preset, "seed": seed}, "elapsed_s": time.perf_counter() - t_start})
+    db_sets, q_sets = build_evaluation_sets(out, area)
+    files["matches"] = out / "results" / "matches.png"
+    counts = plot_match_map(db_sets, q_sets, methods[trained_name]["hits"], files["matches"],
+                            title=f"{trained_name}: top-1 match of each query ({area.name})")
+    say(files["markdown"].read_text())  # with 95 % intervals and paired differences
+    say(f"top-1 map: {counts['correct']} correct, {counts['wrong']} wrong -> {files['matches']}")
+    say("wrote " + ", ".join(str(p) for p in files.values())
+        + f" in {time.perf_counter() - t_start:.0f} s")
+    return {"status": "completed", "methods": methods, "files": files}
