@@ -18,7 +18,11 @@ def synth_stats_line(st: dict) -> str:
             f"{st['train_submaps']} training submaps")
 
 
-def _town(out: Path, preset: str, seed: int, say: Callable[[str], None]):
+def town_or_reuse(out: PathLike, preset: str = "demo", seed: int = 0,
+                  say: Callable[[str], None] = print):
+    """The Area of the synthetic town in ``out``: generated, or reused when its preset and seed
+    match."""
+    out = Path(out)
     from .data.pnv.areas import find_area
     from .data.synth.generate import generate_town
     marker = out / "synth" / "generated.json"
@@ -40,11 +44,14 @@ def _town(out: Path, preset: str, seed: int, say: Callable[[str], None]):
     return st["area"]
 
 
-def _trained(out: Path, cfg, config_name: str, ts, area, say: Callable[[str], None]):
-    """(checkpoint path, training history, whether training was interrupted)."""
+def train_or_reuse(root: PathLike, train_dir: PathLike, cfg, config_name: str, ts, area,
+                   say: Callable[[str], None] = print):
+    """Train ``cfg`` on ``ts`` into ``train_dir`` validating on ``area`` of ``root``, or reuse
+    the model a finished run of the same config left there (resume an unfinished one).
+    Returns (checkpoint path, training history, whether training was interrupted)."""
     from .training.config import load_config
     from .training.trainer import Trainer
-    train_dir = out / "train"
+    train_dir = Path(train_dir)
     done, prev, hist = train_dir / "model.pth", train_dir / "config.yaml", train_dir / "history.json"
     same_config = prev.is_file() and load_config(prev) == cfg
     if done.is_file() and hist.is_file() and same_config:
@@ -53,7 +60,7 @@ def _trained(out: Path, cfg, config_name: str, ts, area, say: Callable[[str], No
     say(f"[3/4] training {cfg.model} {cfg.model_options or ''} on {len(ts)} training submaps, "
         f"{cfg.epochs} epochs (preset '{config_name}') ...")
     resume = (train_dir / "last.pth").is_file() and same_config
-    summary = Trainer(cfg, ts, out, train_dir, val_areas=[(out, area)]).fit(resume=resume)
+    summary = Trainer(cfg, ts, root, train_dir, val_areas=[(root, area)]).fit(resume=resume)
     return done, summary["history"], summary["status"] == "interrupted"
 
 
@@ -77,13 +84,14 @@ def run_demo(out: PathLike = "minkunext-demo", preset: str = "demo", seed: int =
     t_start = time.perf_counter()
     out = Path(out)
     cfg = load_config(config, list(overrides))  # a bad config fails before any work
-    area = _town(out, preset, seed, say)
+    area = town_or_reuse(out, preset, seed, say)
     diff = difficulty_report(out, area)
     say(f"[2/4] training-free baseline: a coarse occupancy-grid descriptor gets AR@1 "
         f"{diff['occupancy_ar@1']:.1f} %; overlap of same-place submaps "
         f"{diff['same_place_overlap']:.2f} vs 50 m apart {diff['far_overlap']:.2f}")
     ts = area_training_tuples(out, area)
-    checkpoint, history, interrupted = _trained(out, cfg, config, ts, area, say)
+    checkpoint, history, interrupted = train_or_reuse(out, out / "train", cfg, config, ts, area,
+                                                      say)
     if interrupted:
         say("training interrupted; run the demo again to continue")
         return {"status": "interrupted"}

@@ -1,0 +1,123 @@
+"""MinkUNeXt vs MinkLoc3Dv2 vs training-free baselines on one synthetic town, same training
+budget, same protocol: AR@1 / AR@1% with 95 % intervals, paired differences, parameters and
+inference time per cloud (beside the machine's dense GEMM rate measured in the same run).
+
+The learned models train with the `demo` recipe (same epochs, batch, lr schedule, time budget,
+seed); MinkUNeXt at the demo preset's quarter width, MinkLoc3Dv2 at its released size (the two
+have about the same number of parameters). A model already trained in the folder with the same
+config is reused (the demo's own `train/` for MinkUNeXt).
+
+Run: python benchmarks/compare.py [--town minkunext-demo] [--preset demo] [--seed 0]
+     [--config demo] [--set key=value ...]   -> TOWN/compare/results.{md,json}, recall.png
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import gemm_rate, machine_line  # noqa: E402
+
+LEARNED = {  # name -> (registry model, model_options, training folder under the town)
+    "MinkUNeXt": ("minkunext", None, "train"),  # None: the config's own options
+    "MinkLoc3Dv2": ("minkloc3dv2", {"init": "kaiming"}, "train-minkloc3dv2"),
+}
+
+
+def _ms_per_cloud(model, clouds, repeat: int = 3) -> float:
+    from minkunext import embed_clouds
+    embed_clouds(model, clouds[:4], batch_size=16)  # warm-up
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        embed_clouds(model, clouds, batch_size=16)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) / len(clouds) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--town", default="minkunext-demo", help="town folder (generated if missing)")
+    ap.add_argument("--preset", default="demo", help="town preset")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", default="demo", help="training preset or YAML (both models)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--models", nargs="+", default=list(LEARNED), choices=list(LEARNED))
+    args = ap.parse_args()
+
+    from pathlib import Path
+
+    from minkunext.data.pnv import read_submap
+    from minkunext.data.pnv.tuples import area_training_tuples
+    from minkunext.demo import town_or_reuse, train_or_reuse
+    from minkunext.evaluation.benchmark import evaluate_area
+    from minkunext.evaluation.difficulty import difficulty_report
+    from minkunext.evaluation.report import write_methods
+    from minkunext.models import create_model, load_pretrained
+    from minkunext.runtime import tune_cpu_allocator
+    from minkunext.training.config import config_to_dict, load_config
+    tune_cpu_allocator()
+    print(machine_line())
+    print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
+    town = Path(args.town)
+    area = town_or_reuse(town, args.preset, args.seed)
+    ts = area_training_tuples(town, area)
+    base = load_config(args.config, args.set)
+    sample = sorted((town / area.folder).rglob("*.bin"))[:64]
+    clouds = [read_submap(p, area.points_per_submap) for p in sample]
+    methods, meta = {}, {}
+    for name in args.models:
+        model_name, options, folder = LEARNED[name]
+        cfg = dataclasses.replace(base, model=model_name,
+                                  model_options=base.model_options if options is None else options)
+        ckpt, history, interrupted = train_or_reuse(town, town / folder, cfg, args.config, ts, area)
+        if interrupted:
+            print("interrupted; run again to continue")
+            return
+        model = load_pretrained(ckpt)
+        r = evaluate_area(model, town, area, batch_size=16, progress=False)
+        label = f"{name} ({args.config} recipe)"
+        methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
+        meta[label] = {"parameters": sum(p.numel() for p in model.parameters()),
+                       "ms_per_cloud": _ms_per_cloud(model, clouds),
+                       "config": config_to_dict(cfg),
+                       "training_s": history[-1].get("elapsed_s") if history else None,
+                       "epochs": len(history)}
+    sc = create_model("scan_context")
+    r = evaluate_area(sc, town, area, batch_size=16, progress=False)
+    methods["Scan Context (training-free)"] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n",
+                                                                 "hits")}
+    meta["Scan Context (training-free)"] = {"parameters": 0, "ms_per_cloud": _ms_per_cloud(sc, clouds)}
+    diff = difficulty_report(town, area)
+    methods["occupancy grid (training-free)"] = {
+        "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
+        "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
+    files = write_methods(methods, town / "compare", area.name, extra={"models": meta,
+                                                                       "training_submaps": len(ts)})
+    res = json.loads(files["json"].read_text())
+    print(f"\n| method ({area.name}) | AR@1 | AR@1% | parameters | ms / cloud |")
+    print("| --- | --- | --- | --- | --- |")
+    for name, m in res["methods"].items():
+        ci = m.get("ar@1_ci")
+        ci1 = m.get("ar@1%_ci")
+        extra = meta.get(name, {})
+        params = f"{extra['parameters'] / 1e6:.2f} M" if "parameters" in extra else "-"
+        ms = f"{extra['ms_per_cloud']:.1f}" if "ms_per_cloud" in extra else "-"
+        print(f"| {name} | {m['ar@1']:.1f} [{ci[0]:.1f}, {ci[1]:.1f}] | {m['ar@1%']:.1f} "
+              f"[{ci1[0]:.1f}, {ci1[1]:.1f}] | {params} | {ms} |")
+    print()
+    for p in res.get("paired", []):
+        lo, hi = p["ar@1_ci"]
+        print(f"{p['a']} - {p['b']}: AR@1 {p['ar@1']:+.1f} [{lo:+.1f}, {hi:+.1f}]")
+    print("wrote " + ", ".join(str(p) for p in files.values()))
+
+
+if __name__ == "__main__":
+    torch.manual_seed(0)
+    main()
