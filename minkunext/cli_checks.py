@@ -26,36 +26,22 @@ def _number(text: str, kind, what: str):
     return value
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    v = _number(text, int, "an integer >= 1")
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return v
+def _bounded(name: str, kind, what: str, ok):
+    """An argparse type ``name``: ``kind(text)`` (finite) for which ``ok(value)`` holds."""
+    def parse(text: str):
+        v = _number(text, kind, what)
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return v
+    parse.__name__ = parse.__qualname__ = name
+    parse.__doc__ = f"argparse type: {what}."
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    v = _number(text, int, "an integer >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return v
-
-
-def positive_float(text: str) -> float:
-    """argparse type: a finite number > 0."""
-    v = _number(text, float, "a finite number > 0")
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return v
-
-
-def non_negative_float(text: str) -> float:
-    """argparse type: a finite number >= 0."""
-    v = _number(text, float, "a finite number >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return v
+positive_int = _bounded("positive_int", int, "an integer >= 1", lambda v: v >= 1)
+non_negative_int = _bounded("non_negative_int", int, "an integer >= 0", lambda v: v >= 0)
+positive_float = _bounded("positive_float", float, "a finite number > 0", lambda v: v > 0)
+non_negative_float = _bounded("non_negative_float", float, "a finite number >= 0", lambda v: v >= 0)
 
 
 def _existing_ancestor(path: Path) -> Path:

@@ -8,7 +8,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 from torch import nn
 
-from ..data.pnv import Area, build_evaluation_sets, get_area, list_runs, read_submap
+from ..data.pnv import Area, build_evaluation_sets, get_area, list_runs, read_submaps
 from ..embedding import embed_clouds
 from .recall import evaluate_descriptors
 
@@ -47,16 +47,9 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
     db_sets, q_sets = build_evaluation_sets(root, area, check_files=not skip_bad)
     paths = sorted({e["query"] for d in db_sets for e in d.values()} |
                    {e["query"] for d in q_sets for e in d.values()})
-    clouds, good, skipped = [], [], []
-    for p in paths:
-        try:
-            clouds.append(read_submap(root / p, area.points_per_submap))
-            good.append(p)
-        except (ValueError, FileNotFoundError) as e:
-            if not skip_bad:
-                raise
-            log.warning("skipping %s", e)
-            skipped.append(str(e))
+    clouds, kept, skipped = read_submaps([root / p for p in paths], area.points_per_submap,
+                                         skip_bad)
+    good = [paths[i] for i in kept]
     if skipped:
         bad = set(paths) - set(good)
         db_sets, q_sets = _drop_entries(db_sets, q_sets, bad)

@@ -11,7 +11,7 @@ import numpy as np
 from torch import nn
 
 from ..data.frame import SubmapFrame, read_frame
-from ..data.pnv.layout import PathLike, read_locations, read_submap
+from ..data.pnv.layout import PathLike, read_locations, read_submaps
 from ..data.submaps import ScanSource, SubmapOptions, build_submaps, record_path
 from ..embedding import embed_clouds
 from .map import IndexOptions, PlaceMap, new_meta
@@ -62,16 +62,9 @@ def embed_files(model: nn.Module, files: Sequence[Path], num_points: Optional[in
     the readable files, their positions in ``files``, messages of the skipped ones)."""
     out, kept, skipped = [], [], []
     for s in range(0, len(files), chunk):
-        clouds = []
-        for i in range(s, min(s + chunk, len(files))):
-            try:
-                clouds.append(read_submap(files[i], num_points))
-                kept.append(i)
-            except (ValueError, FileNotFoundError) as e:
-                if not skip_bad:
-                    raise
-                log.warning("skipping %s", e)
-                skipped.append(str(e))
+        clouds, got, bad = read_submaps(files[s:s + chunk], num_points, skip_bad)
+        kept += [s + i for i in got]
+        skipped += bad
         if clouds:
             out.append(_checked(embed_clouds(model, clouds, batch_size=batch_size, device=device,
                                              progress=progress), [files[i] for i in

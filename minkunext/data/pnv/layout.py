@@ -3,15 +3,18 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Sequence, Union
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from ...atomic import atomic_write_bytes
 from .areas import Area
+
+log = logging.getLogger(__name__)
 
 PathLike = Union[str, os.PathLike]
 # benchmark submaps lie in [-1, 1]; beyond this (a rotated or jittered copy stays far below) the
@@ -101,6 +104,23 @@ def read_submap(path: PathLike, num_points: Optional[int] = 4096) -> np.ndarray:
         raise ValueError(f"{path}: values up to {m:.3g}, not a normalised submap (benchmark "
                          "submaps lie in [-1, 1]; a raw metric scan? embed it with --raw)")
     return pts
+
+
+def read_submaps(paths: Sequence[PathLike], num_points: Optional[int] = 4096,
+                 skip_bad: bool = False) -> Tuple[List[np.ndarray], List[int], List[str]]:
+    """Submaps of ``paths``: (the clouds read, their positions in ``paths``, the messages of the
+    files skipped as unreadable; with ``skip_bad`` False the first bad file raises)."""
+    clouds, kept, skipped = [], [], []
+    for i, path in enumerate(paths):
+        try:
+            clouds.append(read_submap(path, num_points))
+            kept.append(i)
+        except (ValueError, FileNotFoundError) as e:
+            if not skip_bad:
+                raise
+            log.warning("skipping %s", e)
+            skipped.append(str(e))
+    return clouds, kept, skipped
 
 
 def write_submap(path: PathLike, points: np.ndarray) -> None:
