@@ -8,7 +8,8 @@ have about the same number of parameters). A model already trained in the folder
 config is reused (the demo's own `train/` for MinkUNeXt).
 
 Run: python benchmarks/compare.py [--town minkunext-demo] [--preset demo] [--seed 0]
-     [--config demo] [--set key=value ...]   -> TOWN/compare/results.{md,json}, recall.png
+     [--config demo] [--set key=value ...] [--protocol same-sensor|cross-sensor|...]
+     -> TOWN/compare[-PROTOCOL]/results.{md,json}, recall.png
 """
 from __future__ import annotations
 
@@ -49,11 +50,15 @@ def main() -> None:
     ap.add_argument("--config", default="demo", help="training preset or YAML (both models)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--models", nargs="+", default=list(LEARNED), choices=list(LEARNED))
+    ap.add_argument("--protocol", help="a sensor protocol of a town recording a sensor per run "
+                    "(same-sensor, cross-sensor, ...: minkunext.data.pnv.sensors)")
     args = ap.parse_args()
 
     from pathlib import Path
 
     from minkunext.data.pnv import read_submap
+    from minkunext.data.pnv.areas import find_area
+    from minkunext.data.pnv.sensors import sensor_protocol
     from minkunext.data.pnv.tuples import area_training_tuples
     from minkunext.demo import town_or_reuse, train_or_reuse
     from minkunext.evaluation.benchmark import evaluate_area
@@ -66,8 +71,15 @@ def main() -> None:
     print(machine_line())
     print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
     town = Path(args.town)
-    area = town_or_reuse(town, args.preset, args.seed)
-    ts = area_training_tuples(town, area)
+    area = find_area(town) if (town / "synth" / "area.json").is_file() else None
+    area = area or town_or_reuse(town, args.preset, args.seed)
+    suffix = ""
+    if args.protocol:
+        ts, area = sensor_protocol(town, area, args.protocol)
+        suffix = f"-{args.protocol}"
+        print(f"protocol {args.protocol}: {len(ts)} training submaps, evaluated on {area.name}")
+    else:
+        ts = area_training_tuples(town, area)
     base = load_config(args.config, args.set)
     sample = sorted((town / area.folder).rglob("*.bin"))[:64]
     clouds = [read_submap(p, area.points_per_submap) for p in sample]
@@ -76,7 +88,8 @@ def main() -> None:
         model_name, options, folder = LEARNED[name]
         cfg = dataclasses.replace(base, model=model_name,
                                   model_options=base.model_options if options is None else options)
-        ckpt, history, interrupted = train_or_reuse(town, town / folder, cfg, args.config, ts, area)
+        ckpt, history, interrupted = train_or_reuse(town, town / (folder + suffix), cfg,
+                                                    args.config, ts, area)
         if interrupted:
             print("interrupted; run again to continue")
             return
@@ -98,7 +111,7 @@ def main() -> None:
     methods["occupancy grid (training-free)"] = {
         "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
         "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
-    files = write_methods(methods, town / "compare", area.name, extra={"models": meta,
+    files = write_methods(methods, town / f"compare{suffix}", area.name, extra={"models": meta,
                                                                        "training_submaps": len(ts)})
     res = json.loads(files["json"].read_text())
     print(f"\n| method ({area.name}) | AR@1 | AR@1% | parameters | ms / cloud |")

@@ -45,7 +45,12 @@ def _load_model(args: argparse.Namespace):
     from .models import create_model, load_pretrained
     if hasattr(args, "device"):
         args.device = default_device(args.device)
-        print(f"device: {args.device}")
+        msg = f"device: {args.device}"
+        if getattr(args, "precision", None):
+            from .embedding import resolve_precision
+            args.precision = resolve_precision(args.precision, args.device)
+            msg += f", precision {args.precision}"
+        print(msg)
     if args.checkpoint:
         return load_pretrained(args.checkpoint, name=args.model), True
     args.model = args.model or "minkunext"
@@ -68,7 +73,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         areas = [sensor_area(get_area(a), args.sensor) for a in areas]
     model, _ = _load_model(args)
     results = evaluate(model, args.root, areas=areas, batch_size=args.batch_size,
-                       device=args.device, skip_bad=args.skip_bad)
+                       device=args.device, skip_bad=args.skip_bad, precision=args.precision)
     results = with_intervals(results, args.bootstrap)
     label = args.checkpoint or f"{args.model} (untrained)"
     print(results_markdown(results, label=label))
@@ -204,7 +209,7 @@ def _cmd_embed(args: argparse.Namespace) -> int:
         raise ValueError(f"none of the {len(files)} input files could be read")
     try:
         desc = embed_clouds(model, clouds, batch_size=args.batch_size, device=args.device,
-                            progress=True)
+                            progress=True, precision=args.precision)
     except ValueError as e:  # clouds[i] -> the file it came from
         raise ValueError(name_items(str(e), "clouds", good)) from None
     buf = io.BytesIO()
@@ -334,7 +339,8 @@ def _cmd_index(args: argparse.Namespace) -> int:
                                       options=SubmapOptions(length=args.length,
                                                             spacing=args.spacing, frame=fr),
                                       index=opts, batch_size=args.batch_size,
-                                      device=args.device, skip_bad=args.skip_bad, progress=True)
+                                      device=args.device, skip_bad=args.skip_bad, progress=True,
+                                      precision=args.precision)
         from .data.anchors import write_run_anchors  # metric scans for localize --refine
         from .mapping.build import DEFAULT_CSV
         write_run_anchors(out / "submaps" / args.run, DEFAULT_CSV, [str(i) for i in
@@ -343,7 +349,7 @@ def _cmd_index(args: argparse.Namespace) -> int:
         new, skipped = map_from_runs(model, args.runs, ckpt, args.subdir, args.csv, opts, frame,
                                      batch_size=args.batch_size, device=args.device,
                                      skip_bad=args.skip_bad, progress=True,
-                                     num_points=args.num_points)
+                                     num_points=args.num_points, precision=args.precision)
     pm = add_to_map(existing, new)
     pm.save(out)
     for s in skipped:
@@ -378,7 +384,7 @@ def _map_from_bag(args: argparse.Namespace, model, ckpt, frame, opts):
                          skip_bad=args.skip_bad)
     return map_from_runs(model, [root / args.run], ckpt, index=opts, relative_to=args.out,
                          batch_size=args.batch_size, device=args.device,
-                         skip_bad=args.skip_bad, progress=True)
+                         skip_bad=args.skip_bad, progress=True, precision=args.precision)
 
 
 def _scans_and_poses(args: argparse.Namespace):
@@ -426,7 +432,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{args.queries}: no query files")
     frame = read_frame(args.frame) if args.frame else None
     results, skipped = localize_files(pm, model, files, args.raw, args.k, args.rerank, frame,
-                                      args.skip_bad, args.device, args.format)
+                                      args.skip_bad, args.device, args.format, args.precision)
     refined = []
     if args.refine:
         from .mapping.refine import refine_results
@@ -453,8 +459,12 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
 
 def _device_argument(p: argparse.ArgumentParser) -> None:
+    from .embedding import PRECISIONS
     p.add_argument("--device", default=None,
                    help="cpu, cuda or cuda:N (default: cuda when available, else cpu)")
+    p.add_argument("--precision", default="fp32", choices=PRECISIONS,
+                   help="embedding precision: fp32 (default), bf16, or auto (bf16 where the "
+                   "CPU has AMX / AVX512-BF16 or the GPU supports it)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -30,14 +30,40 @@ def default_device(requested: Optional[Union[str, torch.device]] = None,
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def _bf16_fast(device: torch.device) -> bool:
+    """Whether bf16 GEMMs run in hardware here: AMX / AVX512-BF16 CPUs, bf16-capable GPUs."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        cpu = getattr(torch, "cpu", None)
+        return any(bool(getattr(cpu, f, lambda: False)()) for f in
+                   ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+    return False
+
+
+def resolve_precision(precision: str, device: Union[str, torch.device]) -> str:
+    """``"fp32"`` or ``"bf16"``: ``auto`` is bf16 where :func:`_bf16_fast` holds, else fp32."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if _bf16_fast(torch.device(device)) else "fp32"
+    return precision
+
+
 def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_size: float = 0.01,
                  batch_size: int = 16, device: Optional[Union[str, torch.device]] = None,
-                 progress: bool = False) -> np.ndarray:
-    """Descriptors [len(clouds), D] of float clouds [N, 3] (benchmark's normalised frame); the
-    model in eval mode, no gradients, quantised as in training. ``device``: see
+                 progress: bool = False, precision: str = "fp32") -> np.ndarray:
+    """Descriptors [len(clouds), D] (float32) of float clouds [N, 3] (benchmark's normalised
+    frame); the model in eval mode, no gradients, quantised as in training. ``device``: see
     :func:`default_device` (CUDA when available unless the model is on another accelerator);
-    the model is moved there."""
+    the model is moved there. ``precision``: ``fp32``, ``bf16`` (convolutions under autocast,
+    norms and pooling in fp32) or ``auto`` (bf16 where the hardware runs it, see
+    :func:`resolve_precision`)."""
     device = default_device(device, model)
+    low = resolve_precision(precision, device) == "bf16"
     if batch_size < 1:
         raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
     for i, c in enumerate(clouds):
@@ -60,7 +86,12 @@ def embed_clouds(model: nn.Module, clouds: Sequence[np.ndarray], quantization_si
                 except ValueError as e:  # collate counts from the batch start: name clouds[i]
                     raise ValueError(re.sub(r"^clouds\[(\d+)\]", lambda m: f"clouds["
                                             f"{int(m.group(1)) + s}]", str(e))) from None
-                out.append(model(x).float().cpu().numpy())
+                if low:
+                    with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
+                        y = model(x)
+                else:
+                    y = model(x)
+                out.append(y.float().cpu().numpy())
                 x.manager.release()
     finally:
         model.train(was_training)

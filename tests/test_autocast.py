@@ -285,3 +285,26 @@ def test_fp32_model_outside_autocast_is_fp32():
     d64 = model.double()(collate(street_batch(2, 512, seed=5), 0.01, dtype=torch.float64))
     assert d64.dtype == torch.float64
     assert np.allclose(d64.detach().numpy(), d.numpy(), rtol=1e-4, atol=1e-6)
+
+
+def test_embed_clouds_precision_bf16_tracks_fp32(monkeypatch):
+    import minkunext.embedding as emb
+    from minkunext.data.toy import street_batch
+    from minkunext.models import create_model
+    torch.manual_seed(0)
+    model = create_model("minkunext", planes=(8, 8, 16, 16, 16, 16, 8, 8), init_dim=8,
+                         descriptor_dim=32)
+    clouds = street_batch(4, 1500, seed=3)
+    a = emb.embed_clouds(model, clouds, device="cpu", precision="fp32")
+    b = emb.embed_clouds(model, clouds, device="cpu", precision="bf16")
+    assert a.dtype == b.dtype == np.float32
+    assert not np.array_equal(a, b)  # bf16 really ran
+    cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert cos.min() > 0.999
+    monkeypatch.setattr(emb, "_bf16_fast", lambda device: False)
+    assert emb.resolve_precision("auto", "cpu") == "fp32"
+    np.testing.assert_array_equal(emb.embed_clouds(model, clouds, device="cpu", precision="auto"), a)
+    monkeypatch.setattr(emb, "_bf16_fast", lambda device: True)
+    assert emb.resolve_precision("auto", "cpu") == "bf16"
+    with pytest.raises(ValueError, match="precision"):
+        emb.embed_clouds(model, clouds, device="cpu", precision="fp8")

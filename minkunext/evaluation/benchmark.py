@@ -40,8 +40,9 @@ def _drop_entries(database_sets, query_sets, bad: set):
 
 def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, device=None,
                   skip_bad: bool = False, quantization_size: float = 0.01,
-                  progress: bool = True) -> dict:
-    """Recall figures of one area; with ``skip_bad`` unreadable submaps are skipped and listed."""
+                  progress: bool = True, precision: str = "fp32") -> dict:
+    """Recall figures of one area; with ``skip_bad`` unreadable submaps are skipped and listed;
+    ``precision``: of the embedding (see :func:`minkunext.embedding.embed_clouds`)."""
     area = get_area(area)
     root = Path(benchmark_root)
     db_sets, q_sets = build_evaluation_sets(root, area, check_files=not skip_bad)
@@ -53,7 +54,8 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
     if skipped:
         bad = set(paths) - set(good)
         db_sets, q_sets = _drop_entries(db_sets, q_sets, bad)
-    desc = embed_clouds(model, clouds, quantization_size, batch_size, device, progress=progress)
+    desc = embed_clouds(model, clouds, quantization_size, batch_size, device, progress=progress,
+                        precision=precision)
     row = {p: i for i, p in enumerate(good)}
     dim = desc.shape[1]
     db_desc = [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(len(d), dim) for d in db_sets]
@@ -85,11 +87,12 @@ def run_coverage(benchmark_root, area: Area) -> dict:
 def evaluate(model: nn.Module, benchmark_root, areas: Sequence[str] = ("oxford", "university",
                                                                          "residential", "business"),
              batch_size: int = 16, device=None, skip_bad: bool = False,
-             progress: bool = True) -> Dict[str, dict]:
+             progress: bool = True, precision: str = "fp32") -> Dict[str, dict]:
     """Per-area results and their mean (areas weighted equally) under key ``'mean'``."""
     resolved = [get_area(a) for a in areas]  # an unknown area fails before any embedding
     results = {area.name: evaluate_area(model, benchmark_root, area, batch_size, device, skip_bad,
-                                        progress=progress) for area in resolved}
+                                        progress=progress, precision=precision)
+               for area in resolved}
     results["mean"] = mean_of(results)
     return results
 

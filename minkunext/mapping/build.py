@@ -57,7 +57,8 @@ def read_run_folder(run_dir: PathLike, subdir: str = DEFAULT_SUBDIR, csv: str = 
 
 def embed_files(model: nn.Module, files: Sequence[Path], num_points: Optional[int] = 4096,
                 batch_size: int = 16, chunk: int = 256, device=None, skip_bad: bool = False,
-                progress: bool = False) -> Tuple[np.ndarray, List[int], List[str]]:
+                progress: bool = False,
+                precision: str = "fp32") -> Tuple[np.ndarray, List[int], List[str]]:
     """Descriptors of benchmark submap files, read ``chunk`` at a time; returns (descriptors of
     the readable files, their positions in ``files``, messages of the skipped ones)."""
     out, kept, skipped = [], [], []
@@ -67,6 +68,7 @@ def embed_files(model: nn.Module, files: Sequence[Path], num_points: Optional[in
         skipped += bad
         if clouds:
             out.append(_checked(embed_clouds(model, clouds, batch_size=batch_size, device=device,
+                                             precision=precision,
                                              progress=progress), [files[i] for i in
                                                                   kept[-len(clouds):]]))
     dim = int(getattr(model, "descriptor_dim", 0))
@@ -86,7 +88,8 @@ def map_from_runs(model: nn.Module, run_dirs: Sequence[PathLike], checkpoint: Op
                   index: IndexOptions = IndexOptions(), frame: Optional[SubmapFrame] = None,
                   relative_to: Optional[PathLike] = None, batch_size: int = 16, device=None,
                   skip_bad: bool = False, progress: bool = False,
-                  num_points: Optional[int] = None) -> Tuple[PlaceMap, List[str]]:
+                  num_points: Optional[int] = None,
+                  precision: str = "fp32") -> Tuple[PlaceMap, List[str]]:
     """A map of the submaps of benchmark run folders (every run with the same frame and submap
     options); returns (map, skipped-file messages). Sources are stored relative to
     ``relative_to`` when given (maps that carry their submaps), else absolute. ``num_points``
@@ -111,7 +114,7 @@ def map_from_runs(model: nn.Module, run_dirs: Sequence[PathLike], checkpoint: Op
         num_points = frames[0]["num_points"]
     num_points = 4096 if num_points is None else int(num_points)
     desc, kept, skipped = embed_files(model, files, num_points, batch_size, device=device,
-                                      skip_bad=skip_bad, progress=progress)
+                                      skip_bad=skip_bad, progress=progress, precision=precision)
     if not kept:
         raise ValueError(f"{run_dirs[0]}: no readable submap to map")
     pos = np.concatenate(positions)[kept]
@@ -137,8 +140,8 @@ def map_from_scans(model: nn.Module, scans: Sequence[ScanSource], poses: np.ndar
                    options: SubmapOptions = SubmapOptions(), timestamps: Optional[Sequence] = None,
                    index: IndexOptions = IndexOptions(), sensor_to_world: Optional[np.ndarray] =
                    None, world_fix: Optional[np.ndarray] = None, batch_size: int = 16,
-                   device=None, skip_bad: bool = False,
-                   progress: bool = False) -> Tuple[PlaceMap, List[str]]:
+                   device=None, skip_bad: bool = False, progress: bool = False,
+                   precision: str = "fp32") -> Tuple[PlaceMap, List[str]]:
     """A map of metric scans [Mi, 3+] (files or callables) with poses [N, 4, 4] (sensor to a z-up
     world): submaps are built into ``map_dir/submaps/<run>`` (resumable) and embedded. A
     recording reader (ROS bags) calls this with its scans and poses."""
@@ -148,7 +151,7 @@ def map_from_scans(model: nn.Module, scans: Sequence[ScanSource], poses: np.ndar
                   subdir=DEFAULT_SUBDIR, skip_bad=skip_bad, progress=progress)
     return map_from_runs(model, [root / run], checkpoint, index=index, relative_to=map_dir,
                          batch_size=batch_size, device=device, skip_bad=skip_bad,
-                         progress=progress)
+                         progress=progress, precision=precision)
 
 
 def add_to_map(existing: Optional[PlaceMap], new: PlaceMap) -> PlaceMap:

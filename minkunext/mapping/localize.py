@@ -95,7 +95,7 @@ def load_query(path: PathLike, raw: bool, frame: Optional[SubmapFrame],
 
 def localize(place_map: PlaceMap, model: nn.Module, clouds: Sequence[np.ndarray],
              names: Optional[Sequence[str]] = None, k: int = 5, rerank: Optional[int] = None,
-             device=None) -> List[Localization]:
+             device=None, precision: str = "fp32") -> List[Localization]:
     """Top-``k`` map entries of each normalised query cloud [4096, 3] (one at a time, timed)."""
     check_model(place_map, model)
     names = list(names) if names is not None else [f"query {i}" for i in range(len(clouds))]
@@ -103,7 +103,7 @@ def localize(place_map: PlaceMap, model: nn.Module, clouds: Sequence[np.ndarray]
     for name, cloud in zip(names, clouds):
         t0 = time.perf_counter()
         try:
-            desc = embed_clouds(model, [cloud], batch_size=1, device=device)
+            desc = embed_clouds(model, [cloud], batch_size=1, device=device, precision=precision)
         except ValueError as e:
             raise ValueError(f"{name}: {e}") from None
         if not np.isfinite(desc).all():
@@ -132,7 +132,8 @@ def _matches(place_map: PlaceMap, name: str, desc: np.ndarray, k: int,
 def localize_files(place_map: PlaceMap, model: nn.Module, files: Sequence[PathLike],
                    raw: bool, k: int = 5, rerank: Optional[int] = None,
                    frame: Optional[SubmapFrame] = None, skip_bad: bool = False,
-                   device=None, fmt: Optional[str] = None) -> Tuple[List[Localization], List[str]]:
+                   device=None, fmt: Optional[str] = None,
+                   precision: str = "fp32") -> Tuple[List[Localization], List[str]]:
     """Localise query files (raw metric scans with ``raw``, else benchmark submaps); returns
     (results, messages of the skipped files)."""
     check_model(place_map, model)
@@ -149,7 +150,7 @@ def localize_files(place_map: PlaceMap, model: nn.Module, files: Sequence[PathLi
             skipped.append(str(e))
             continue
         t1 = time.perf_counter()
-        res = localize(place_map, model, [cloud], [str(f)], k, rerank, device)[0]
+        res = localize(place_map, model, [cloud], [str(f)], k, rerank, device, precision)[0]
         res.timings = {"preprocess": t1 - t0, **res.timings}
         results.append(res)
     return results, skipped
