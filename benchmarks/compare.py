@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--config", default="demo", help="training preset or YAML (both models)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--models", nargs="+", default=list(LEARNED), choices=list(LEARNED))
+    ap.add_argument("--init", default="kaiming", choices=["kaiming", "released"],
+                    help="MinkLoc3Dv2's initialisation (MinkUNeXt follows the config)")
     ap.add_argument("--protocol", help="a sensor protocol of a town recording a sensor per run "
                     "(same-sensor, cross-sensor, ...: minkunext.data.pnv.sensors)")
     args = ap.parse_args()
@@ -86,6 +88,10 @@ def main() -> None:
     methods, meta = {}, {}
     for name in args.models:
         model_name, options, folder = LEARNED[name]
+        if options is not None:
+            options = dict(options, init=args.init)
+            if args.init != "kaiming":
+                folder += f"-{args.init}"
         cfg = dataclasses.replace(base, model=model_name,
                                   model_options=base.model_options if options is None else options)
         ckpt, history, interrupted = train_or_reuse(town, town / (folder + suffix), cfg,
@@ -111,7 +117,8 @@ def main() -> None:
     methods["occupancy grid (training-free)"] = {
         "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
         "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
-    files = write_methods(methods, town / f"compare{suffix}", area.name, extra={"models": meta,
+    tag = suffix + (f"-init-{args.init}" if args.init != "kaiming" else "")
+    files = write_methods(methods, town / f"compare{tag}", area.name, extra={"models": meta,
                                                                        "training_submaps": len(ts)})
     res = json.loads(files["json"].read_text())
     print(f"\n| method ({area.name}) | AR@1 | AR@1% | parameters | ms / cloud |")
