@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--config", default="demo", help="training preset or YAML (both models)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--models", nargs="+", default=list(LEARNED), choices=list(LEARNED))
+    ap.add_argument("--set-minkloc3dv2", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="overrides for MinkLoc3Dv2's config only (e.g. lr=0.0001)")
     ap.add_argument("--init", default="kaiming", choices=["kaiming", "released"],
                     help="MinkLoc3Dv2's initialisation (MinkUNeXt follows the config)")
     ap.add_argument("--protocol", help="a sensor protocol of a town recording a sensor per run "
@@ -88,11 +90,15 @@ def main() -> None:
     methods, meta = {}, {}
     for name in args.models:
         model_name, options, folder = LEARNED[name]
+        own = base
         if options is not None:
             options = dict(options, init=args.init)
             if args.init != "kaiming":
                 folder += f"-{args.init}"
-        cfg = dataclasses.replace(base, model=model_name,
+            if args.set_minkloc3dv2:
+                own = load_config(args.config, list(args.set) + list(args.set_minkloc3dv2))
+                folder += "-" + "-".join(x.replace("=", "") for x in args.set_minkloc3dv2)
+        cfg = dataclasses.replace(own, model=model_name,
                                   model_options=base.model_options if options is None else options)
         ckpt, history, interrupted = train_or_reuse(town, town / (folder + suffix), cfg,
                                                     args.config, ts, area)
@@ -101,7 +107,8 @@ def main() -> None:
             return
         model = load_pretrained(ckpt)
         r = evaluate_area(model, town, area, batch_size=16, progress=False)
-        label = f"{name} ({args.config} recipe)"
+        label = f"{name} ({args.config} recipe" + "".join(
+            f", {x}" for x in (args.set_minkloc3dv2 if options is not None else [])) + ")"
         methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
         meta[label] = {"parameters": sum(p.numel() for p in model.parameters()),
                        "ms_per_cloud": _ms_per_cloud(model, clouds),
@@ -117,7 +124,8 @@ def main() -> None:
     methods["occupancy grid (training-free)"] = {
         "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
         "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
-    tag = suffix + (f"-init-{args.init}" if args.init != "kaiming" else "")
+    tag = suffix + (f"-init-{args.init}" if args.init != "kaiming" else "") + "".join(
+        f"-{x.replace('=', '')}" for x in args.set_minkloc3dv2)
     files = write_methods(methods, town / f"compare{tag}", area.name, extra={"models": meta,
                                                                        "training_submaps": len(ts)})
     res = json.loads(files["json"].read_text())
