@@ -93,7 +93,12 @@ def test_two_process_trainer_equals_single_process(tmp_path):
     root = str(tmp_path / "data")
     mp.spawn(_trainer_worker, args=(2, str(tmp_path / "init"), root, str(tmp_path / "two")),
              nprocs=2, join=True)
-    one = _fit(root, str(tmp_path / "one"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the workers: the same GEMM blocking, the same rounding
+    try:
+        one = _fit(root, str(tmp_path / "one"))
+    finally:
+        torch.set_num_threads(threads)
     assert one["status"] == "completed" and one["steps"] > 2
     a = torch.load(tmp_path / "one" / "model.pth", weights_only=True)["state_dict"]
     b = torch.load(tmp_path / "two" / "model.pth", weights_only=True)["state_dict"]
