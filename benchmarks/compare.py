@@ -17,13 +17,11 @@ import argparse
 import dataclasses
 import json
 import sys
-import time
 
-import numpy as np
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import gemm_rate, machine_line  # noqa: E402
+from _common import gemm_rate, machine_line, timeit  # noqa: E402
 
 LEARNED = {  # name -> (registry model, model_options, training folder under the town)
     "MinkUNeXt": ("minkunext", None, "train"),  # None: the config's own options
@@ -33,13 +31,8 @@ LEARNED = {  # name -> (registry model, model_options, training folder under the
 
 def _ms_per_cloud(model, clouds, repeat: int = 3) -> float:
     from minkunext import embed_clouds
-    embed_clouds(model, clouds[:4], batch_size=16)  # warm-up
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        embed_clouds(model, clouds, batch_size=16)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) / len(clouds) * 1e3
+    return timeit(lambda: embed_clouds(model, clouds, batch_size=16), repeat=repeat) \
+        / len(clouds) * 1e3
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """Truncated Smooth-AP (MinkLoc3Dv2's ranking loss, as MinkUNeXt trains with it)."""
 from __future__ import annotations
 
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 
@@ -11,9 +11,12 @@ def _sigmoid(x: torch.Tensor, tau: float) -> torch.Tensor:
     return 1.0 / (1.0 + torch.exp(torch.clamp(-x / tau, -50.0, 50.0)))
 
 
-def euclidean_similarity(embeddings: torch.Tensor) -> torch.Tensor:
-    """``-||e_q - e_z||`` for every pair [B, B] (exact differences, zero-safe gradient)."""
-    return -torch.cdist(embeddings, embeddings, compute_mode="donot_use_mm_for_euclid_dist")
+def euclidean_similarity(embeddings: torch.Tensor,
+                         queries: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``-||e_q - e_z||`` of every query row (default: every embedding) against every embedding
+    [Q, B] (exact differences, zero-safe gradient)."""
+    q = embeddings if queries is None else queries
+    return -torch.cdist(q, embeddings, compute_mode="donot_use_mm_for_euclid_dist")
 
 
 def _check(embeddings: torch.Tensor, positives_mask: torch.Tensor,
@@ -34,7 +37,7 @@ def _check(embeddings: torch.Tensor, positives_mask: torch.Tensor,
 def _ap_rows(emb: torch.Tensor, rows: slice, pos: torch.Tensor, neg: torch.Tensor, tau: float,
              k: int) -> torch.Tensor:
     """AP of the queries ``rows`` (all of them; rows without a positive give 0) [len(rows)]."""
-    s = -torch.cdist(emb[rows], emb, compute_mode="donot_use_mm_for_euclid_dist")  # [Q, B]
+    s = euclidean_similarity(emb, emb[rows])  # [Q, B]
     pos, neg = pos[rows], neg[rows]
     s_pos = s.detach().masked_fill(~pos, float("-inf"))
     top = torch.topk(s_pos, k=k, dim=1, largest=True, sorted=True).indices  # [Q, k]
