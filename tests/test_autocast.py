@@ -109,9 +109,11 @@ def _check_kind(rng, kind, feats_dtype, sizes, device="cpu", dtype=BF16):
     assert max(errors.values()) <= TOL, errors
 
 
-def test_conv_bias_under_autocast(rng):
+@pytest.mark.parametrize("k,stride", [(1, 1), (3, 1), (2, 2)])
+def test_conv_bias_under_autocast(rng, k, stride):
+    """The bias is in every output row, from the centre offset (k1, k3) or alone (k2 s2)."""
     x = random_cells(rng, (60, 30), dtype=torch.float32, channels=4)
-    conv = Conv3d(4, 6, 1, bias=True)
+    conv = Conv3d(4, 6, k, stride=stride, bias=True)
     with torch.no_grad():
         conv.bias.normal_()
     ref = conv(x).feats
@@ -120,7 +122,7 @@ def test_conv_bias_under_autocast(rng):
         y.float().sum().backward()
     assert y.dtype == BF16 and rel(y, ref) <= TOL
     assert conv.bias.grad.dtype == torch.float32
-    assert torch.allclose(conv.bias.grad, torch.full((1, 6), float(len(x))), rtol=1e-2)
+    assert torch.allclose(conv.bias.grad, torch.full((1, 6), float(len(y))), rtol=1e-2)
 
 
 @pytest.mark.parametrize("kind", ["submanifold_k3", "down_k2s2"])

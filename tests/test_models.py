@@ -48,6 +48,21 @@ def test_every_model_forward_backward(name):
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
 
 
+@pytest.mark.parametrize("name", [n for n in list_models() if "baseline" not in model_entry(n).tags])
+def test_inference_in_place_equals_the_graph_path(name):
+    """Inference (no gradient) overwrites norm outputs in place (activations, residual sums):
+    descriptors equal those of the same eval-mode forward with autograd recording (no in-place),
+    for every model and every block kind."""
+    torch.manual_seed(0)
+    model = create_model(name, **small_overrides(name)).eval()
+    x = collate(street_batch(3, 512, seed=1), 0.01)
+    graph = model(x)
+    assert graph.requires_grad
+    with torch.no_grad():
+        fast = model(collate(street_batch(3, 512, seed=1), 0.01))
+    assert torch.allclose(fast, graph.detach(), rtol=1e-5, atol=1e-6)
+
+
 # The paper's Oxford AR@1 along its ablation path, and sizes (REFERENCE.md), as literals.
 PAPER_OXFORD_AR1 = {"minkunext": 97.5, "minkunext-ablation-g1.1": 92.2,
                     "minkunext-ablation-g1.3": 92.8, "minkunext-ablation-g2.2": 93.3,

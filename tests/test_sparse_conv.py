@@ -83,8 +83,15 @@ def test_gradcheck(rng, kind, k, stride):
     kmap = next(v for key, v in x.manager.cache.items() if key[0] == "kmap")
     feats = x.feats.clone().requires_grad_(True)
     weight = layer.weight.detach().clone().requires_grad_(True)
+    bias = torch.randn(1, 3, dtype=torch.float64, requires_grad=True)
     assert kmap.num_out == len(y)
     assert torch.autograd.gradcheck(lambda f, w: sparse_conv(f, w, kmap), (feats, weight))
+    # the bias starts every output row (from the centre offset's product where there is one)
+    assert torch.autograd.gradcheck(lambda f, w, b: sparse_conv(f, w, kmap, b),
+                                    (feats, weight, bias))
+    with torch.no_grad():
+        assert torch.allclose(sparse_conv(feats, weight, kmap, bias),
+                              sparse_conv(feats, weight, kmap) + bias, rtol=0, atol=1e-12)
 
 
 def test_backward_matches_dense_autograd(rng):

@@ -88,9 +88,13 @@ def _gem_reference(x: SparseTensor, p: torch.Tensor, eps: float) -> torch.Tensor
 
 
 @pytest.mark.parametrize("p0", [3.0, 2.4])
-def test_gem_fast_paths_equal_the_reference(rng, p0):
-    """Values of the inference path (x*x*x / in-place pow) and of the training path (fused
-    clamp-pow) equal the plain per-item formula; so do the gradients of x and p."""
+@pytest.mark.parametrize("block_rows", [None, 7])
+def test_gem_fast_paths_equal_the_reference(rng, p0, block_rows, monkeypatch):
+    """Values of the inference path (x*x*x / in-place pow, in blocks of rows: one block per item,
+    or blocks of 7 rows that split every item) and of the training path (fused clamp-pow) equal
+    the plain per-item formula; so do the gradients of x and p."""
+    if block_rows:
+        monkeypatch.setattr("minkunext.models.gem._BLOCK_ELEMENTS", block_rows * 4)
     x = random_cells(rng, (300, 500, 80), dtype=torch.float64, channels=4)
     x = x.replace(x.feats * 2)  # about half the values fall below eps and are clamped
     gem = GeM(p=p0).double()

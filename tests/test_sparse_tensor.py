@@ -76,6 +76,26 @@ def test_featurewise_modules_keep_cells(rng):
     assert torch.allclose(GELU()(x).feats, torch.nn.functional.gelu(x.feats))
 
 
+@pytest.mark.parametrize("act,ref", [(ReLU, torch.relu), (GELU, torch.nn.functional.gelu)])
+def test_inplace_activation_only_without_a_graph(rng, act, ref):
+    """inplace=True overwrites the input under no_grad; with a graph it leaves the input and its
+    gradient as the out-of-place activation's."""
+    x = random_cells(rng, (20, 5), channels=4, dtype=torch.float32)
+    want = ref(x.feats)
+    feats = x.feats.clone()
+    with torch.no_grad():
+        y = act(inplace=True)(x.replace(feats))
+    assert y.feats.data_ptr() == feats.data_ptr() and torch.equal(feats, want)
+    feats = x.feats.clone().requires_grad_(True)
+    y = act(inplace=True)(x.replace(feats))
+    assert y.feats.data_ptr() != feats.data_ptr() and torch.equal(feats.detach(), x.feats)
+    y.feats.sum().backward()
+    f2 = x.feats.clone().requires_grad_(True)
+    ref(f2).sum().backward()
+    assert torch.allclose(feats.grad, f2.grad)
+    assert act()(x).feats.data_ptr() != x.feats.data_ptr()  # the default never overwrites
+
+
 def test_cat_and_pooling(rng):
     x = random_cells(rng, (20, 0, 5), channels=3)
     y = cat(x, x.replace(2 * x.feats))

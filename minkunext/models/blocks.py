@@ -12,16 +12,17 @@ import torch
 from torch import nn
 
 from ..sparse import GELU, BatchNorm, Conv3d, LayerNorm, ReLU, SparseTensor, global_avg_pool
-from ..sparse.nn import broadcast_to_cells
+from ..sparse.nn import broadcast_to_cells, no_graph
 
 ACTIVATIONS = {"relu": ReLU, "gelu": GELU}
 NORMS = {"batch": BatchNorm, "layer": LayerNorm}
 
 
-def make_activation(name: str) -> nn.Module:
+def make_activation(name: str, inplace: bool = False) -> nn.Module:
+    """An activation by name; ``inplace``: see :class:`minkunext.sparse.nn.ReLU`."""
     if name not in ACTIVATIONS:
         raise ValueError(f"activation: unknown {name!r}, expected one of {sorted(ACTIVATIONS)}")
-    return ACTIVATIONS[name]()
+    return ACTIVATIONS[name](inplace=inplace)
 
 
 def make_norm(name: str, channels: int) -> nn.Module:
@@ -38,7 +39,12 @@ def _downsample(in_channels: int, out_channels: int):
 
 
 def _add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
-    return a.replace(a.feats + b.feats)
+    """a + b; into ``a``'s features (a block's fresh norm output) when no autograd graph records
+    them and the sum keeps their dtype."""
+    fa, fb = a.feats, b.feats
+    if no_graph(fa) and fa.shape == fb.shape and torch.promote_types(fa.dtype, fb.dtype) == fa.dtype:
+        return a.replace(fa.add_(fb))
+    return a.replace(fa + fb)
 
 
 class MinkNeXtBlock(nn.Module):
@@ -58,7 +64,7 @@ class MinkNeXtBlock(nn.Module):
         self.norm1 = make_norm(norm, hidden)
         self.pwconv2 = Conv3d(hidden, out_channels, 3)
         self.norm2 = make_norm(norm, out_channels)
-        self.act = make_activation(activation)
+        self.act = make_activation(activation, inplace=True)
         self.downsample = _downsample(in_channels, out_channels)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -79,7 +85,7 @@ class BasicBlock(nn.Module):
         self.norm1 = make_norm(norm, out_channels)
         self.conv2 = Conv3d(out_channels, out_channels, 3)
         self.norm2 = make_norm(norm, out_channels)
-        self.act = make_activation(activation)
+        self.act = make_activation(activation, inplace=True)
         self.downsample = _downsample(in_channels, out_channels)
 
     def residual_branch(self, x: SparseTensor) -> SparseTensor:
@@ -105,7 +111,7 @@ class BottleneckBlock(nn.Module):
         self.norm2 = make_norm(norm, hidden)
         self.conv3 = Conv3d(hidden, out_channels, 1)
         self.norm3 = make_norm(norm, out_channels)
-        self.act = make_activation(activation)
+        self.act = make_activation(activation, inplace=True)
         self.downsample = _downsample(in_channels, out_channels)
 
     def forward(self, x: SparseTensor) -> SparseTensor:

@@ -5,7 +5,11 @@ import torch
 from torch import nn
 
 from ..sparse import SparseTensor, global_avg_pool
-from ..sparse.nn import batch_counts
+from ..sparse.nn import batch_counts, batch_segments
+
+# Inference raises and sums rows in blocks of at most this many elements (cache-sized temporaries
+# instead of three full-size copies of the features).
+_BLOCK_ELEMENTS = 1 << 18
 
 
 class _ClampPow(torch.autograd.Function):
@@ -51,16 +55,31 @@ class GeM(nn.Module):
             raise ValueError(f"batch items {empty} have no cells: a descriptor of nothing is "
                              "undefined (drop empty clouds before embedding)")
         feats = x.feats
+        if not (torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad)):
+            return self._inference(x, float(self.p))
         if feats.dtype in (torch.float16, torch.bfloat16):
             feats = feats.float()
-        if torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad):
-            p = self.p.to(feats.dtype)  # a bf16 model's p, raised in fp32 too
-            powered = _ClampPow.apply(feats, p, self.eps)
-        else:  # inference: a Python exponent, in place (x^3 as two multiplications)
-            p = float(self.p)
-            base = feats.clamp(min=self.eps)
-            powered = base * base * base if p == 3.0 else base.pow_(p)
+        p = self.p.to(feats.dtype)  # a bf16 model's p, raised in fp32 too
+        powered = _ClampPow.apply(feats, p, self.eps)
         return global_avg_pool(x.replace(powered)).pow(1.0 / p)
+
+    def _inference(self, x: SparseTensor, p: float) -> torch.Tensor:
+        """No gradient: per item, blocks of rows copied to the compute dtype, clamped and raised
+        in place (x^3 as two multiplications) and summed; the features are never copied whole."""
+        low = x.feats.dtype in (torch.float16, torch.bfloat16)
+        dtype = torch.float32 if low else x.feats.dtype
+        rows = max(1, _BLOCK_ELEMENTS // max(x.num_channels, 1))
+        means = []
+        for seg in batch_segments(x, x.feats):
+            total = torch.zeros(x.num_channels, dtype=dtype, device=seg.device)
+            for s in range(0, seg.shape[0], rows):
+                b = seg[s:s + rows].to(dtype, copy=True).clamp_(min=self.eps)
+                if p == 3.0:
+                    total += torch.mul(b, b).mul_(b).sum(0)
+                else:
+                    total += b.pow_(p).sum(0)
+            means.append(total / seg.shape[0])
+        return torch.stack(means).pow(1.0 / p)
 
     def extra_repr(self) -> str:
         return f"p={self.p.item():.4f}, eps={self.eps}"

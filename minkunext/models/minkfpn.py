@@ -51,7 +51,7 @@ class MinkFPN(nn.Module):
             self.tconvs.append(ConvTranspose3d(descriptor_dim, descriptor_dim, 2, stride=2))
         lateral = planes[-1 - num_top_down] if num_top_down < len(planes) else planes[0]
         self.conv1x1.append(Conv3d(lateral, descriptor_dim, 1))
-        self.relu = ReLU()
+        self.relu = ReLU(inplace=True)  # on fresh norm outputs only
         self.pool = GeM()
         initialise_(self, init)
 

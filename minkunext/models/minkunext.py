@@ -79,7 +79,7 @@ class MinkUNeXt(nn.Module):
             setattr(self, f"block{5 + j}", stage(planes[4 + j] + skip_dims[j], planes[4 + j],
                                                   layers[4 + j]))
             dec_in = planes[4 + j]
-        self.relu = ReLU()
+        self.relu = ReLU(inplace=True)  # on fresh norm outputs only
         self.final = Conv3d(dec_in, descriptor_dim, 1, bias=True)
         self.GeM_pool = GeM(gem_p, gem_eps)
         self.init = init

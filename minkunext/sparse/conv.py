@@ -67,9 +67,7 @@ class _ConvBase(nn.Module):
         weight = self.weight
         if weight.dtype != x.feats.dtype and autocast_dtype(x.feats, weight) is None:
             raise ValueError(f"input: features are {x.feats.dtype} but the weight is {weight.dtype}")
-        out = sparse_conv(x.feats, weight, kmap)  # in the autocast dtype under autocast
-        if self.bias is not None:
-            out = out + self.bias.to(out.dtype)
+        out = sparse_conv(x.feats, weight, kmap, self.bias)  # in the autocast dtype under autocast
         return SparseTensor.from_set(out_set, out)
 
     def extra_repr(self) -> str:

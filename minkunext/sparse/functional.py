@@ -56,13 +56,27 @@ def _chunks(kmap: KernelMap, rows: int):
             yield i, in_idx[s:s + rows], out_idx[s:s + rows], False
 
 
-def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+def _start(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+           bias: Optional[torch.Tensor]) -> torch.Tensor:
+    """The output before any offset is added: the bias in every row, or zeros."""
+    if bias is None:
+        return feats.new_zeros(kmap.num_out, weight.shape[2])
+    return bias.reshape(1, -1).expand(kmap.num_out, -1).clone()
+
+
+def _identity_offsets(kmap: KernelMap):
+    return [i for i, flag in enumerate(kmap.identity) if flag and kmap.counts[i]]
+
+
+def _conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+                  bias: Optional[torch.Tensor] = None) -> torch.Tensor:
     width = max(weight.shape[1], weight.shape[2])
-    ident = [i for i, flag in enumerate(kmap.identity) if flag and kmap.counts[i]]
+    ident = _identity_offsets(kmap)
     if ident:  # the centre of a submanifold conv covers every row: start from it, no zero fill
-        out = torch.mm(feats, weight[ident[0]])
+        out = (torch.mm(feats, weight[ident[0]]) if bias is None
+               else torch.addmm(bias.reshape(1, -1), feats, weight[ident[0]]))
     else:
-        out = feats.new_zeros(kmap.num_out, weight.shape[2])
+        out = _start(feats, weight, kmap, bias)
     for i, in_idx, out_idx, is_ident in _chunks(kmap, _chunk_rows(width)):
         if ident and i == ident[0]:
             continue
@@ -158,14 +172,18 @@ def _mm_rows(dst: torch.Tensor, a: torch.Tensor, w: torch.Tensor, rows: int,
             dst[s:e] = torch.mm(blk, w)[:e - s]
 
 
-def _conv_forward_buckets(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+def _conv_forward_buckets(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+                          bias: Optional[torch.Tensor] = None) -> torch.Tensor:
     rows = _bucket_rows(max(weight.shape[1], weight.shape[2]))
-    ident = [i for i, flag in enumerate(kmap.identity) if flag and kmap.counts[i]]
-    if ident:  # the centre of a submanifold conv covers every row: start from it, no zero fill
+    ident = _identity_offsets(kmap)
+    if ident and bias is None:  # the centre covers every row: start from it, no zero fill
         out = feats.new_empty(kmap.num_out, weight.shape[2])
         _mm_rows(out, feats, weight[ident[0]], rows, accumulate=False)
+    elif ident:
+        out = _start(feats, weight, kmap, bias)
+        _mm_rows(out, feats, weight[ident[0]], rows, accumulate=True)
     else:
-        out = feats.new_zeros(kmap.num_out, weight.shape[2])
+        out = _start(feats, weight, kmap, bias)
     for i, in_idx, out_idx, is_ident in _chunks(kmap, rows):
         if ident and i == ident[0]:
             continue
@@ -201,19 +219,24 @@ def _conv_backward_buckets(grad_out: torch.Tensor, feats: torch.Tensor, weight: 
 
 
 class SparseConvFunction(torch.autograd.Function):
-    """out[o] = sum over pairs (p, o, i) of the kernel map of feats[p] @ weight[i]."""
+    """out[o] = bias + sum over pairs (p, o, i) of the kernel map of feats[p] @ weight[i]."""
 
     @staticmethod
     def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
-                dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+                dtype: Optional[torch.dtype] = None,
+                bias: Optional[torch.Tensor] = None) -> torch.Tensor:
         ctx.feats_dtype, ctx.weight_dtype = feats.dtype, weight.dtype
+        ctx.bias_dtype = None if bias is None else bias.dtype
+        ctx.bias_shape = None if bias is None else bias.shape
         if dtype is not None:  # autocast: compute (and save) in the low precision
             feats, weight = feats.to(dtype), weight.to(dtype)
+        if bias is not None:
+            bias = bias.to(feats.dtype)
         ctx.save_for_backward(feats, weight)
         ctx.kmap = kmap
         if _uses_buckets(feats):
-            return _conv_forward_buckets(feats, weight, kmap)
-        return _conv_forward(feats, weight, kmap)
+            return _conv_forward_buckets(feats, weight, kmap, bias)
+        return _conv_forward(feats, weight, kmap, bias)
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):
@@ -224,10 +247,16 @@ class SparseConvFunction(torch.autograd.Function):
                                   ctx.needs_input_grad[1], ctx.weight_dtype)
         if grad_x is not None:
             grad_x = grad_x.to(ctx.feats_dtype)
-        return grad_x, grad_w, None, None
+        grad_b = None
+        if ctx.bias_dtype is not None and ctx.needs_input_grad[4]:
+            grad_b = grad_out.sum(0, dtype=torch.promote_types(grad_out.dtype, ctx.bias_dtype))
+            grad_b = grad_b.to(ctx.bias_dtype).reshape(ctx.bias_shape)
+        return grad_x, grad_w, None, None, grad_b
 
 
-def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    """Apply a kernel map with weights [K, Cin, Cout] to features [N_in, Cin] -> [N_out, Cout]
-    (in the autocast dtype under ``torch.autocast``, see the module docstring)."""
-    return SparseConvFunction.apply(feats, weight, kmap, autocast_dtype(feats, weight))
+def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+                bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Apply a kernel map with weights [K, Cin, Cout] to features [N_in, Cin] -> [N_out, Cout],
+    plus ``bias`` [Cout] (any shape of Cout elements) in every output row (in the autocast dtype
+    under ``torch.autocast``, see the module docstring)."""
+    return SparseConvFunction.apply(feats, weight, kmap, autocast_dtype(feats, weight), bias)

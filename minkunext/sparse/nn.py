@@ -63,15 +63,37 @@ class LayerNorm(nn.Module):
         return x.replace(y.to(x.feats.dtype))  # (CUDA autocast runs layer_norm in fp32)
 
 
-class ReLU(nn.Module):
+def no_graph(feats: torch.Tensor) -> bool:
+    """True when no autograd graph records ``feats`` (no gradient mode, or it needs none): an
+    operation may then overwrite it without changing any gradient."""
+    return not (torch.is_grad_enabled() and feats.requires_grad)
+
+
+class _Activation(nn.Module):
+    """``inplace=True``: overwrite the input's features when no autograd graph records them (see
+    :func:`no_graph`; inference), for inputs nothing else reads afterwards (a norm's output)."""
+
+    def __init__(self, inplace: bool = False):
+        super().__init__()
+        self.inplace = inplace
+
+    def extra_repr(self) -> str:
+        return "inplace=True" if self.inplace else ""
+
+
+class ReLU(_Activation):
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if self.inplace and no_graph(x.feats):
+            return x.replace(torch.relu_(x.feats))
         return x.replace(F.relu(x.feats))
 
 
-class GELU(nn.Module):
+class GELU(_Activation):
     """Exact (erf) GELU."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if self.inplace and no_graph(x.feats):
+            return x.replace(torch.ops.aten.gelu_(x.feats))
         return x.replace(F.gelu(x.feats))
 
 
