@@ -169,3 +169,26 @@ def test_broadcast_to_cells_and_eca_gradients(rng):
     pooled = global_avg_pool(x)
     scale = torch.sigmoid(eca.conv(pooled.unsqueeze(1)).squeeze(1))
     assert torch.allclose(y.feats, x.feats * scale[x.coords[:, 0]], rtol=1e-6, atol=1e-7)
+
+
+def test_batch_layout_is_read_to_the_host_once_per_coordinate_set(rng, monkeypatch):
+    """Pooling and broadcasting (ECA blocks, GeM) reuse the set's batch counts and order: after
+    the first call on a set, no further ``tolist`` / ``bool`` host synchronisation."""
+    from minkunext.sparse.nn import batch_segments, broadcast_to_cells
+    x = random_cells(rng, (30, 20, 25), channels=4, dtype=torch.float32)
+    x = SparseTensor(x.coords.flip(0), x.feats.flip(0))  # not grouped by batch item: reordered
+    first = global_avg_pool(x)
+    calls = []
+    for name in ("tolist", "__bool__", "item"):
+        orig = getattr(torch.Tensor, name)
+        monkeypatch.setattr(torch.Tensor, name,
+                            lambda self, *a, _o=orig, _n=name, **k: calls.append(_n) or _o(self, *a, **k))
+    again = global_avg_pool(x.replace(x.feats * 2))
+    back = broadcast_to_cells(x, again)
+    segs = batch_segments(x, x.feats)
+    monkeypatch.undo()
+    assert calls == []
+    assert torch.allclose(again, first * 2)
+    assert [len(s) for s in segs] == [30, 20, 25]
+    rows = x.coords[:, 0]
+    assert torch.equal(back, again[rows])

@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from ..sparse import SparseTensor, global_avg_pool
-from ..sparse.nn import batch_counts, batch_segments
+from ..sparse.nn import batch_count_list, batch_segments
 
 # Inference raises and sums rows in blocks of at most this many elements (cache-sized temporaries
 # instead of three full-size copies of the features).
@@ -49,9 +49,9 @@ class GeM(nn.Module):
         self.eps = eps
 
     def forward(self, x: SparseTensor) -> torch.Tensor:
-        counts = batch_counts(x)
-        if bool((counts == 0).any()):
-            empty = (counts == 0).nonzero().flatten().tolist()
+        counts = batch_count_list(x)
+        if 0 in counts:
+            empty = [i for i, n in enumerate(counts) if n == 0]
             raise ValueError(f"batch items {empty} have no cells: a descriptor of nothing is "
                              "undefined (drop empty clouds before embedding)")
         feats = x.feats

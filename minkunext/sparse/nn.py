@@ -106,35 +106,45 @@ def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:
 
 
 def batch_counts(x: SparseTensor) -> torch.Tensor:
-    """Number of cells of each batch item [batch_size] (int64)."""
-    return torch.bincount(x.coords[:, 0], minlength=x.batch_size)[: x.batch_size]
+    """Number of cells of each batch item [batch_size] (int64; computed once per coordinate set)."""
+    return _batch_layout(x)[0]
 
 
-def _batch_order(x: SparseTensor) -> Optional[torch.Tensor]:
-    """None when the cells are grouped by batch item (collate's and every derived set's order),
-    else the stable sort by batch index that groups them (each item's rows keep their order)."""
-    b = x.coords[:, 0]
-    if b.numel() > 1 and not bool((b[1:] >= b[:-1]).all()):
-        return torch.argsort(b, stable=True)
-    return None
+def batch_count_list(x: SparseTensor) -> List[int]:
+    """:func:`batch_counts` as Python ints (no host synchronisation after the first call)."""
+    return _batch_layout(x)[1]
+
+
+def _batch_layout(x: SparseTensor):
+    """(counts tensor, counts list, order) of ``x``'s coordinate set, cached on its manager: the
+    host synchronisations (``tolist``, the sortedness test) happen once per set, not per layer.
+    ``order`` is None when the cells are grouped by batch item (collate's and every derived
+    set's order), else the stable sort by batch index that groups them."""
+    def build():
+        b = x.coords[:, 0]
+        counts = torch.bincount(b, minlength=x.batch_size)[: x.batch_size]
+        order = None
+        if b.numel() > 1 and not bool((b[1:] >= b[:-1]).all()):
+            order = torch.argsort(b, stable=True)
+        return counts, counts.tolist(), order
+    return x.manager.cached(("batch_layout", x.cset.id), build)
 
 
 def batch_segments(x: SparseTensor, feats: torch.Tensor) -> List[torch.Tensor]:
     """``feats`` (rows of ``x``'s cells) split into one contiguous block per batch item.
     Reductions over these blocks are deterministic on every device, unlike a scatter-add."""
-    order = _batch_order(x)
+    _, counts, order = _batch_layout(x)
     if order is not None:
         feats = feats.index_select(0, order)
-    return list(torch.split(feats, batch_counts(x).tolist()))
+    return list(torch.split(feats, counts))
 
 
 def broadcast_to_cells(x: SparseTensor, per_item: torch.Tensor) -> torch.Tensor:
     """Row ``b`` of ``per_item`` [batch_size, C] for every cell of batch item ``b`` -> [N, C].
     Its gradient is one sum per item (deterministic; a gather's backward scatter-adds)."""
-    counts = batch_counts(x).tolist()
+    _, counts, order = _batch_layout(x)
     rows = [per_item[i].expand(n, -1) for i, n in enumerate(counts)]
     out = torch.cat(rows) if rows else per_item.new_zeros(0, per_item.shape[1])
-    order = _batch_order(x)
     if order is not None:  # back to the cells' order: a permutation, no two rows collide
         out = out.index_select(0, torch.argsort(order))
     return out
