@@ -29,3 +29,13 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "cuda" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(params=["offsets", "dense"])
+def conv_path(request, monkeypatch):
+    """Runs a test once per implementation of a convolution with K > 1: per-offset gathers, GEMMs
+    and scatters, and the dense-block GEMM (normally only for K x Cin <= _TABLE_WIDTH)."""
+    width = 0 if request.param == "offsets" else 1 << 30
+    monkeypatch.setattr("minkunext.sparse.functional._TABLE_WIDTH", width)
+    return request.param
+

@@ -21,6 +21,8 @@ from minkunext.sparse.functional import autocast_dtype
 
 from conftest import random_cells
 
+pytestmark = pytest.mark.usefixtures("conv_path")  # both conv implementations
+
 TOL = 2e-2
 BF16 = torch.bfloat16
 # name -> (module class, kernel, stride, input tensor stride, transposed target)

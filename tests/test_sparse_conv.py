@@ -9,6 +9,8 @@ from minkunext.sparse.functional import sparse_conv
 from conftest import random_cells
 from dense_reference import dense_conv, dense_conv_transpose
 
+pytestmark = pytest.mark.usefixtures("conv_path")  # both conv implementations
+
 SIZES = [(7, 1, 30), (40, 13)]  # several clouds of different sizes, one with a single point
 
 

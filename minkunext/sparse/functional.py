@@ -218,6 +218,64 @@ def _conv_backward_buckets(grad_out: torch.Tensor, feats: torch.Tensor, weight: 
     return grad_x, grad_w
 
 
+# ---- small kernels: one GEMM per block of rows over the map's dense layout --------------------
+# When K x Cin is small (the k5 stem on one channel: 125), per-offset gathers, GEMMs and scatters
+# of a few channels each cost far more than the arithmetic. Instead, per block of output rows, the
+# input rows of every pair are copied into a zero matrix [rows, K x Cin] at (out row, offset) and
+# multiplied once by the kernel as a [K x Cin, Cout] matrix (absent neighbours are zeros).
+_TABLE_WIDTH = 128
+_TABLE_ROWS = 4096  # output rows per block (a bucket size: see _bucket)
+
+
+def _uses_table(weight: torch.Tensor) -> bool:
+    return weight.shape[0] > 1 and weight.shape[0] * weight.shape[1] <= _TABLE_WIDTH
+
+
+def _dense_blocks(feats: torch.Tensor, kmap: KernelMap, k: int, buckets: bool):
+    """(start, stop, dense block [rows', K x Cin], pair slice) per block of output rows; rows' is
+    the bucket size of the block for CPU bf16 / fp16 (padding rows zero), else its row count."""
+    pos, rows, bounds = kmap.dense_pairs(_TABLE_ROWS)
+    cin = feats.shape[1]
+    for j, s in enumerate(range(0, kmap.num_out, _TABLE_ROWS)):
+        e = min(s + _TABLE_ROWS, kmap.num_out)
+        lo, hi = bounds[j], bounds[j + 1]
+        m = _bucket(e - s) if buckets else e - s
+        a = feats.new_zeros(m * k, cin)
+        a.index_copy_(0, pos[lo:hi] - s * k, feats.index_select(0, rows[lo:hi]))
+        yield s, e, a.view(m, k * cin), slice(lo, hi)
+
+
+def _conv_forward_table(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+                        bias: Optional[torch.Tensor], buckets: bool) -> torch.Tensor:
+    k, cin, cout = weight.shape
+    w2 = weight.reshape(k * cin, cout)
+    out = feats.new_empty(kmap.num_out, cout)
+    for s, e, a, _ in _dense_blocks(feats, kmap, k, buckets):
+        y = torch.mm(a, w2) if bias is None else torch.addmm(bias.reshape(1, -1), a, w2)
+        out[s:e] = y[:e - s]
+    return out
+
+
+def _conv_backward_table(grad_out: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor,
+                         kmap: KernelMap, need_x: bool, need_w: bool, weight_dtype: torch.dtype,
+                         buckets: bool):
+    k, cin, cout = weight.shape
+    w2 = weight.reshape(k * cin, cout)
+    grad_x = torch.zeros_like(feats) if need_x else None
+    grad_w = torch.zeros(k * cin, cout, dtype=weight_dtype, device=weight.device) if need_w else None
+    pos, rows, _ = kmap.dense_pairs(_TABLE_ROWS)
+    for s, e, a, pairs in _dense_blocks(feats, kmap, k, buckets):
+        g = grad_out[s:e]
+        if a.shape[0] > e - s:  # padded block: zero gradient rows
+            g = torch.cat([g, g.new_zeros(a.shape[0] - (e - s), cout)])
+        if need_w:
+            grad_w.add_(torch.mm(a.t(), g))
+        if need_x:
+            ga = torch.mm(g, w2.t()).view(-1, cin)
+            grad_x.index_add_(0, rows[pairs], ga.index_select(0, pos[pairs] - s * k))
+    return grad_x, (grad_w.view(k, cin, cout) if need_w else None)
+
+
 class SparseConvFunction(torch.autograd.Function):
     """out[o] = bias + sum over pairs (p, o, i) of the kernel map of feats[p] @ weight[i]."""
 
@@ -234,6 +292,8 @@ class SparseConvFunction(torch.autograd.Function):
             bias = bias.to(feats.dtype)
         ctx.save_for_backward(feats, weight)
         ctx.kmap = kmap
+        if _uses_table(weight):
+            return _conv_forward_table(feats, weight, kmap, bias, _uses_buckets(feats))
         if _uses_buckets(feats):
             return _conv_forward_buckets(feats, weight, kmap, bias)
         return _conv_forward(feats, weight, kmap, bias)
@@ -242,9 +302,13 @@ class SparseConvFunction(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):
         feats, weight = ctx.saved_tensors
         grad_out = grad_out.to(feats.dtype).contiguous()
-        backward = _conv_backward_buckets if _uses_buckets(feats) else _conv_backward
-        grad_x, grad_w = backward(grad_out, feats, weight, ctx.kmap, ctx.needs_input_grad[0],
-                                  ctx.needs_input_grad[1], ctx.weight_dtype)
+        need = (ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.weight_dtype)
+        if _uses_table(weight):
+            grad_x, grad_w = _conv_backward_table(grad_out, feats, weight, ctx.kmap, *need,
+                                                  _uses_buckets(feats))
+        else:
+            backward = _conv_backward_buckets if _uses_buckets(feats) else _conv_backward
+            grad_x, grad_w = backward(grad_out, feats, weight, ctx.kmap, *need)
         if grad_x is not None:
             grad_x = grad_x.to(ctx.feats_dtype)
         grad_b = None

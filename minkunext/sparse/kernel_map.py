@@ -47,6 +47,27 @@ class KernelMap:
     def num_pairs(self) -> int:
         return int(self.in_idx.numel())
 
+    def dense_pairs(self, block_rows: int):
+        """The pairs ordered by output row for a dense [num_out, K] layout: (position
+        ``out * K + offset``, input row, bounds) with ``bounds[j]`` the first pair of output row
+        block ``j`` (blocks of ``block_rows`` rows; the last entry is num_pairs). Built on first
+        use and kept with the map."""
+        key = ("dense_pairs", block_rows)
+        cached = self.__dict__.get(key)
+        if cached is None:
+            k = len(self.counts)
+            device = self.in_idx.device
+            kidx = torch.repeat_interleave(torch.arange(k, device=device),
+                                           torch.tensor(self.counts, device=device))
+            pos = self.out_idx * k + kidx
+            order = torch.argsort(pos)
+            pos, rows = pos[order], self.in_idx[order]
+            edges = torch.arange(0, self.num_out + block_rows, block_rows, device=device) * k
+            bounds = torch.searchsorted(pos, edges.clamp(max=self.num_out * k)).tolist()
+            cached = (pos, rows, bounds)
+            self.__dict__[key] = cached
+        return cached
+
     def groups(self):
         """Yield (kernel index, in rows, out rows, is identity) for every non-empty offset."""
         start = 0
