@@ -31,11 +31,14 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-@pytest.fixture(params=["offsets", "dense"])
+@pytest.fixture(params=["offsets", "dense", "dense-blocks"])
 def conv_path(request, monkeypatch):
     """Runs a test once per implementation of a convolution with K > 1: per-offset gathers, GEMMs
-    and scatters, and the dense-block GEMM (normally only for K x Cin <= _TABLE_WIDTH)."""
-    width = 0 if request.param == "offsets" else 1 << 30
-    monkeypatch.setattr("minkunext.sparse.functional._TABLE_WIDTH", width)
+    and scatters; the dense GEMM (normally only for K x Cin <= _TABLE_WIDTH) on the whole matrix;
+    and the same in blocks of 16 output rows (pairs sorted by output row)."""
+    f = "minkunext.sparse.functional."
+    monkeypatch.setattr(f + "_TABLE_WIDTH", 0 if request.param == "offsets" else 1 << 30)
+    if request.param == "dense-blocks":
+        monkeypatch.setattr(f + "_TABLE_WHOLE", 0)
+        monkeypatch.setattr(f + "_TABLE_ROWS", 16)
     return request.param
-

@@ -224,7 +224,8 @@ def _conv_backward_buckets(grad_out: torch.Tensor, feats: torch.Tensor, weight: 
 # input rows of every pair are copied into a zero matrix [rows, K x Cin] at (out row, offset) and
 # multiplied once by the kernel as a [K x Cin, Cout] matrix (absent neighbours are zeros).
 _TABLE_WIDTH = 128
-_TABLE_ROWS = 4096  # output rows per block (a bucket size: see _bucket)
+_TABLE_ROWS = 4096  # output rows per block (a bucket size: see _bucket) ...
+_TABLE_WHOLE = 1 << 23  # ... unless the whole [N_out, K x Cin] has at most this many elements
 
 
 def _uses_table(weight: torch.Tensor) -> bool:
@@ -232,17 +233,20 @@ def _uses_table(weight: torch.Tensor) -> bool:
 
 
 def _dense_blocks(feats: torch.Tensor, kmap: KernelMap, k: int, buckets: bool):
-    """(start, stop, dense block [rows', K x Cin], pair slice) per block of output rows; rows' is
-    the bucket size of the block for CPU bf16 / fp16 (padding rows zero), else its row count."""
-    pos, rows, bounds = kmap.dense_pairs(_TABLE_ROWS)
+    """(start, stop, dense block [rows', K x Cin], (positions, input rows) of its pairs) per block
+    of output rows; rows' is the bucket size of the block for CPU bf16 / fp16 (padding rows zero),
+    else its row count."""
     cin = feats.shape[1]
-    for j, s in enumerate(range(0, kmap.num_out, _TABLE_ROWS)):
-        e = min(s + _TABLE_ROWS, kmap.num_out)
+    # one block (pairs in map order, no sort) when the whole dense matrix is small enough
+    block = kmap.num_out if kmap.num_out * k * cin <= _TABLE_WHOLE else _TABLE_ROWS
+    pos, rows, bounds = kmap.dense_pairs(0 if block == kmap.num_out else block)
+    for j, s in enumerate(range(0, kmap.num_out, max(block, 1))):
+        e = min(s + block, kmap.num_out)
         lo, hi = bounds[j], bounds[j + 1]
         m = _bucket(e - s) if buckets else e - s
         a = feats.new_zeros(m * k, cin)
         a.index_copy_(0, pos[lo:hi] - s * k, feats.index_select(0, rows[lo:hi]))
-        yield s, e, a.view(m, k * cin), slice(lo, hi)
+        yield s, e, a.view(m, k * cin), (pos[lo:hi], rows[lo:hi])
 
 
 def _conv_forward_table(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
@@ -263,8 +267,7 @@ def _conv_backward_table(grad_out: torch.Tensor, feats: torch.Tensor, weight: to
     w2 = weight.reshape(k * cin, cout)
     grad_x = torch.zeros_like(feats) if need_x else None
     grad_w = torch.zeros(k * cin, cout, dtype=weight_dtype, device=weight.device) if need_w else None
-    pos, rows, _ = kmap.dense_pairs(_TABLE_ROWS)
-    for s, e, a, pairs in _dense_blocks(feats, kmap, k, buckets):
+    for s, e, a, (pos, rows) in _dense_blocks(feats, kmap, k, buckets):
         g = grad_out[s:e]
         if a.shape[0] > e - s:  # padded block: zero gradient rows
             g = torch.cat([g, g.new_zeros(a.shape[0] - (e - s), cout)])
@@ -272,7 +275,7 @@ def _conv_backward_table(grad_out: torch.Tensor, feats: torch.Tensor, weight: to
             grad_w.add_(torch.mm(a.t(), g))
         if need_x:
             ga = torch.mm(g, w2.t()).view(-1, cin)
-            grad_x.index_add_(0, rows[pairs], ga.index_select(0, pos[pairs] - s * k))
+            grad_x.index_add_(0, rows, ga.index_select(0, pos - s * k))
     return grad_x, (grad_w.view(k, cin, cout) if need_w else None)
 
 

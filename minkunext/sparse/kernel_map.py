@@ -47,11 +47,11 @@ class KernelMap:
     def num_pairs(self) -> int:
         return int(self.in_idx.numel())
 
-    def dense_pairs(self, block_rows: int):
-        """The pairs ordered by output row for a dense [num_out, K] layout: (position
-        ``out * K + offset``, input row, bounds) with ``bounds[j]`` the first pair of output row
-        block ``j`` (blocks of ``block_rows`` rows; the last entry is num_pairs). Built on first
-        use and kept with the map."""
+    def dense_pairs(self, block_rows: int = 0):
+        """The pairs for a dense [num_out, K] layout: (position ``out * K + offset``, input row,
+        bounds). ``block_rows`` 0: in map order, bounds [0, num_pairs]; else ordered by output row
+        with ``bounds[j]`` the first pair of output row block ``j`` (blocks of ``block_rows``
+        rows; the last entry is num_pairs). Built on first use and kept with the map."""
         key = ("dense_pairs", block_rows)
         cached = self.__dict__.get(key)
         if cached is None:
@@ -59,11 +59,14 @@ class KernelMap:
             device = self.in_idx.device
             kidx = torch.repeat_interleave(torch.arange(k, device=device),
                                            torch.tensor(self.counts, device=device))
-            pos = self.out_idx * k + kidx
-            order = torch.argsort(pos)
-            pos, rows = pos[order], self.in_idx[order]
-            edges = torch.arange(0, self.num_out + block_rows, block_rows, device=device) * k
-            bounds = torch.searchsorted(pos, edges.clamp(max=self.num_out * k)).tolist()
+            pos, rows = self.out_idx * k + kidx, self.in_idx
+            if block_rows:
+                order = torch.argsort(pos)
+                pos, rows = pos[order], rows[order]
+                edges = torch.arange(0, self.num_out + block_rows, block_rows, device=device) * k
+                bounds = torch.searchsorted(pos, edges.clamp(max=self.num_out * k)).tolist()
+            else:
+                bounds = [0, self.num_pairs]
             cached = (pos, rows, bounds)
             self.__dict__[key] = cached
         return cached
