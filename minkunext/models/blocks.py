@@ -19,7 +19,7 @@ NORMS = {"batch": BatchNorm, "layer": LayerNorm}
 
 
 def make_activation(name: str, inplace: bool = False) -> nn.Module:
-    """An activation by name; ``inplace``: see :class:`minkunext.sparse.nn.ReLU`."""
+    """An activation by name; ``inplace``: see :class:`minkunext.sparse.nn._Activation`."""
     if name not in ACTIVATIONS:
         raise ValueError(f"activation: unknown {name!r}, expected one of {sorted(ACTIVATIONS)}")
     return ACTIVATIONS[name](inplace=inplace)

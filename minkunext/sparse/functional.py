@@ -179,11 +179,10 @@ def _conv_forward_buckets(feats: torch.Tensor, weight: torch.Tensor, kmap: Kerne
     if ident and bias is None:  # the centre covers every row: start from it, no zero fill
         out = feats.new_empty(kmap.num_out, weight.shape[2])
         _mm_rows(out, feats, weight[ident[0]], rows, accumulate=False)
-    elif ident:
-        out = _start(feats, weight, kmap, bias)
-        _mm_rows(out, feats, weight[ident[0]], rows, accumulate=True)
     else:
         out = _start(feats, weight, kmap, bias)
+        if ident:
+            _mm_rows(out, feats, weight[ident[0]], rows, accumulate=True)
     for i, in_idx, out_idx, is_ident in _chunks(kmap, rows):
         if ident and i == ident[0]:
             continue
@@ -232,10 +231,11 @@ def _uses_table(weight: torch.Tensor) -> bool:
     return weight.shape[0] > 1 and weight.shape[0] * weight.shape[1] <= _TABLE_WIDTH
 
 
-def _dense_blocks(feats: torch.Tensor, kmap: KernelMap, k: int, buckets: bool):
-    """(start, stop, dense block [rows', K x Cin], (positions, input rows) of its pairs) per block
-    of output rows; rows' is the bucket size of the block for CPU bf16 / fp16 (padding rows zero),
-    else its row count."""
+def _dense_blocks(feats: torch.Tensor, kmap: KernelMap, k: int, buckets: bool,
+                  build: bool = True):
+    """(start, stop, rows', dense block [rows', K x Cin] or None when not ``build``, (positions,
+    input rows) of its pairs) per block of output rows; rows' is the bucket size of the block
+    for CPU bf16 / fp16 (padding rows zero), else its row count."""
     cin = feats.shape[1]
     # one block (pairs in map order, no sort) when the whole dense matrix is small enough
     block = kmap.num_out if kmap.num_out * k * cin <= _TABLE_WHOLE else _TABLE_ROWS
@@ -244,9 +244,12 @@ def _dense_blocks(feats: torch.Tensor, kmap: KernelMap, k: int, buckets: bool):
         e = min(s + block, kmap.num_out)
         lo, hi = bounds[j], bounds[j + 1]
         m = _bucket(e - s) if buckets else e - s
-        a = feats.new_zeros(m * k, cin)
-        a.index_copy_(0, pos[lo:hi] - s * k, feats.index_select(0, rows[lo:hi]))
-        yield s, e, a.view(m, k * cin), (pos[lo:hi], rows[lo:hi])
+        a = None
+        if build:
+            a = feats.new_zeros(m * k, cin)
+            a.index_copy_(0, pos[lo:hi] - s * k, feats.index_select(0, rows[lo:hi]))
+            a = a.view(m, k * cin)
+        yield s, e, m, a, (pos[lo:hi], rows[lo:hi])
 
 
 def _conv_forward_table(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
@@ -254,7 +257,7 @@ def _conv_forward_table(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelM
     k, cin, cout = weight.shape
     w2 = weight.reshape(k * cin, cout)
     out = feats.new_empty(kmap.num_out, cout)
-    for s, e, a, _ in _dense_blocks(feats, kmap, k, buckets):
+    for s, e, _, a, _ in _dense_blocks(feats, kmap, k, buckets):
         y = torch.mm(a, w2) if bias is None else torch.addmm(bias.reshape(1, -1), a, w2)
         out[s:e] = y[:e - s]
     return out
@@ -267,10 +270,10 @@ def _conv_backward_table(grad_out: torch.Tensor, feats: torch.Tensor, weight: to
     w2 = weight.reshape(k * cin, cout)
     grad_x = torch.zeros_like(feats) if need_x else None
     grad_w = torch.zeros(k * cin, cout, dtype=weight_dtype, device=weight.device) if need_w else None
-    for s, e, a, (pos, rows) in _dense_blocks(feats, kmap, k, buckets):
+    for s, e, m, a, (pos, rows) in _dense_blocks(feats, kmap, k, buckets, build=need_w):
         g = grad_out[s:e]
-        if a.shape[0] > e - s:  # padded block: zero gradient rows
-            g = torch.cat([g, g.new_zeros(a.shape[0] - (e - s), cout)])
+        if m > e - s:  # padded block: zero gradient rows
+            g = torch.cat([g, g.new_zeros(m - (e - s), cout)])
         if need_w:
             grad_w.add_(torch.mm(a.t(), g))
         if need_x:

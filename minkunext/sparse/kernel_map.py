@@ -14,8 +14,8 @@ Layout (as MinkowskiEngine 0.5.4 stores kernels, so the authors' checkpoints loa
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import List, Optional
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
 
 import torch
 
@@ -42,6 +42,8 @@ class KernelMap:
     identity: List[bool]  # offset whose pairs are exactly row i -> row i for every row
     num_in: int
     num_out: int
+    _dense: Dict[int, Tuple[torch.Tensor, torch.Tensor, List[int]]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)  # see dense_pairs
 
     @property
     def num_pairs(self) -> int:
@@ -52,8 +54,7 @@ class KernelMap:
         bounds). ``block_rows`` 0: in map order, bounds [0, num_pairs]; else ordered by output row
         with ``bounds[j]`` the first pair of output row block ``j`` (blocks of ``block_rows``
         rows; the last entry is num_pairs). Built on first use and kept with the map."""
-        key = ("dense_pairs", block_rows)
-        cached = self.__dict__.get(key)
+        cached = self._dense.get(block_rows)
         if cached is None:
             k = len(self.counts)
             device = self.in_idx.device
@@ -68,7 +69,7 @@ class KernelMap:
             else:
                 bounds = [0, self.num_pairs]
             cached = (pos, rows, bounds)
-            self.__dict__[key] = cached
+            self._dense[block_rows] = cached
         return cached
 
     def groups(self):

@@ -71,30 +71,32 @@ def no_graph(feats: torch.Tensor) -> bool:
 
 class _Activation(nn.Module):
     """``inplace=True``: overwrite the input's features when no autograd graph records them (see
-    :func:`no_graph`; inference), for inputs nothing else reads afterwards (a norm's output)."""
+    :func:`no_graph`; inference), for inputs nothing else reads afterwards (a norm's output).
+    Subclasses name the function (``_fn``) and its in-place form (``_fn_``)."""
 
     def __init__(self, inplace: bool = False):
         super().__init__()
         self.inplace = inplace
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if self.inplace and no_graph(x.feats):
+            return x.replace(self._fn_(x.feats))
+        return x.replace(self._fn(x.feats))
 
     def extra_repr(self) -> str:
         return "inplace=True" if self.inplace else ""
 
 
 class ReLU(_Activation):
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        if self.inplace and no_graph(x.feats):
-            return x.replace(torch.relu_(x.feats))
-        return x.replace(F.relu(x.feats))
+    _fn = staticmethod(F.relu)
+    _fn_ = staticmethod(torch.relu_)
 
 
 class GELU(_Activation):
     """Exact (erf) GELU."""
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        if self.inplace and no_graph(x.feats):
-            return x.replace(torch.ops.aten.gelu_(x.feats))
-        return x.replace(F.gelu(x.feats))
+    _fn = staticmethod(F.gelu)
+    _fn_ = staticmethod(torch.ops.aten.gelu_)
 
 
 def cat(a: SparseTensor, b: SparseTensor) -> SparseTensor:
