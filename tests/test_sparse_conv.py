@@ -214,3 +214,26 @@ def test_mirrored_submanifold_map_equals_direct_lookup(rng, k):
     def canon(kk, i, o):
         return torch.sort((kk * 10**6 + o) * 10**6 + i).values
     assert torch.equal(canon(kidx, kmap.in_idx, kmap.out_idx), canon(*ref))
+
+
+@pytest.mark.parametrize("k", [2, 3, 5])
+def test_kernel_map_grouping(rng, k):
+    """Pairs come grouped by offset and by output row within one; the dense layout is the same
+    whether it is built from the ungrouped pairs or after grouping."""
+    from minkunext.sparse.kernel_map import build_kernel_map
+    x = random_cells(rng, (70, 1, 35), channels=1)
+    out_set = x.manager.downsample(x.cset, 2) if k == 2 else x.cset
+    fresh = build_kernel_map(x.cset, out_set, k, 1, False)
+    pos0, rows0, _ = fresh.dense_pairs(0)  # before grouping
+    grouped = build_kernel_map(x.cset, out_set, k, 1, False)
+    kidx = torch.repeat_interleave(torch.arange(k ** 3), torch.tensor(grouped.counts))
+    key = kidx * len(out_set) + grouped.out_idx
+    assert bool((key[1:] > key[:-1]).all())
+    pos1, rows1, _ = grouped.dense_pairs(0)
+    assert torch.equal(pos1, grouped.out_idx * k ** 3 + kidx)
+
+    def canon(pos, rows):
+        return torch.sort(pos * 10**6 + rows).values
+    assert torch.equal(canon(pos0, rows0), canon(pos1, rows1))
+    # the first map groups on demand and then agrees with the second
+    assert torch.equal(fresh.in_idx, grouped.in_idx) and torch.equal(fresh.out_idx, grouped.out_idx)

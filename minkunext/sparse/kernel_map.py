@@ -14,7 +14,6 @@ Layout (as MinkowskiEngine 0.5.4 stores kernels, so the authors' checkpoints loa
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
 import torch
@@ -32,22 +31,43 @@ def kernel_offsets(kernel_size: int, device=None) -> torch.Tensor:
     return torch.stack([i % k, (i // k) % k, i // (k * k)], 1) - r
 
 
-@dataclass
 class KernelMap:
-    """Pairs (in row, out row) grouped by kernel offset, in offset order."""
+    """Pairs (in row, out row) grouped by kernel offset, in offset order, and by output row within
+    an offset. A map built with ``kidx`` (the kernel index of each pair, pairs in any order) is
+    grouped on first use of ``in_idx`` / ``out_idx``; the dense layout needs no grouping."""
 
-    in_idx: torch.Tensor
-    out_idx: torch.Tensor
-    counts: List[int]
-    identity: List[bool]  # offset whose pairs are exactly row i -> row i for every row
-    num_in: int
-    num_out: int
-    _dense: Dict[int, Tuple[torch.Tensor, torch.Tensor, List[int]]] = field(
-        default_factory=dict, init=False, repr=False, compare=False)  # see dense_pairs
+    def __init__(self, in_idx: torch.Tensor, out_idx: torch.Tensor, counts: List[int],
+                 identity: List[bool], num_in: int, num_out: int,
+                 kidx: Optional[torch.Tensor] = None):
+        self.counts = counts
+        self.identity = identity  # offset whose pairs are exactly row i -> row i for every row
+        self.num_in = num_in
+        self.num_out = num_out
+        self._pairs = (in_idx, out_idx)
+        self._kidx = kidx
+        self._dense: Dict[int, Tuple[torch.Tensor, torch.Tensor, List[int]]] = {}
+
+    def _grouped(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        if self._kidx is not None:
+            in_idx, out_idx = self._pairs
+            key = self._kidx * self.num_out + out_idx  # unique: one pair per (offset, out row)
+            if len(self.counts) * self.num_out < 1 << 31:
+                key = key.to(torch.int32)  # sorts about 2.5x faster than int64 on CPU
+            order = torch.sort(key, stable=True).indices
+            self._pairs, self._kidx = (in_idx[order], out_idx[order]), None
+        return self._pairs
+
+    @property
+    def in_idx(self) -> torch.Tensor:
+        return self._grouped()[0]
+
+    @property
+    def out_idx(self) -> torch.Tensor:
+        return self._grouped()[1]
 
     @property
     def num_pairs(self) -> int:
-        return int(self.in_idx.numel())
+        return int(self._pairs[0].numel())
 
     def dense_pairs(self, block_rows: int = 0):
         """The pairs for a dense [num_out, K] layout: (position ``out * K + offset``, input row,
@@ -57,10 +77,13 @@ class KernelMap:
         cached = self._dense.get(block_rows)
         if cached is None:
             k = len(self.counts)
-            device = self.in_idx.device
-            kidx = torch.repeat_interleave(torch.arange(k, device=device),
-                                           torch.tensor(self.counts, device=device))
-            pos, rows = self.out_idx * k + kidx, self.in_idx
+            rows, out_idx = self._pairs
+            device = rows.device
+            kidx = self._kidx
+            if kidx is None:
+                kidx = torch.repeat_interleave(torch.arange(k, device=device),
+                                               torch.tensor(self.counts, device=device))
+            pos = out_idx * k + kidx
             if block_rows:
                 order = torch.argsort(pos)
                 pos, rows = pos[order], rows[order]
@@ -114,14 +137,12 @@ def build_kernel_map(in_set: CoordinateSet, out_set: CoordinateSet, kernel_size:
         kidx, in_idx, out_idx = _pairs_columns(in_set, out_set, offs, k, unit)
     else:
         kidx, in_idx, out_idx = _pairs_linear(in_set, out_set, offs)
-    order = torch.argsort(kidx * n_out + out_idx)
-    in_idx, out_idx = in_idx[order], out_idx[order]
     counts = torch.bincount(kidx, minlength=kv).tolist()
     identity = [False] * kv
     if in_set is out_set:
         for i in (offs == 0).all(1).nonzero().flatten().tolist():
             identity[i] = counts[i] == n_out  # a cell always finds itself
-    return KernelMap(in_idx, out_idx, counts, identity, len(in_set), n_out)
+    return KernelMap(in_idx, out_idx, counts, identity, len(in_set), n_out, kidx)
 
 
 def _match(kind: torch.Tensor, found: torch.Tensor):
@@ -181,20 +202,27 @@ def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Te
     n_out = len(out_set)
     parts = []
     step = max(1, _QUERY_ROWS // (n_out * k))
+    span = (k - 1) * unit
     for s in range(0, num_columns or k * k, step):
         # queries in sorted order: each searchsorted walks the keys monotonically (cache friendly)
         stop = min(s + step, num_columns or k * k)
-        base = out_set.sorted_keys[None, :] + deltas[s:stop, None]  # [B, n_out]
-        pos0 = torch.searchsorted(in_set.sorted_keys, base)  # sk[pos0] >= base: diff >= 0
-        for j in range(k):
-            pos = pos0 + j
+        base = (out_set.sorted_keys[None, :] + deltas[s:stop, None]).view(-1)  # [B * n_out]
+        pos = torch.searchsorted(in_set.sorted_keys, base)  # sk[pos] >= base: diff >= 0
+        flat = None  # query of each live entry (None: all of them, in order)
+        for _ in range(k):
+            # keys are distinct and sorted, so the j-th key after pos is in range only if the
+            # (j-1)-th was: keep only the queries still in range
             diff = sk[pos] - base
-            ok = diff <= (k - 1) * unit
-            if unit > 1:
-                ok &= torch.remainder(diff, unit) == 0
-            flat = ok.view(-1).nonzero().squeeze(1)
-            col = flat % n_out
-            c = zlookup[diff.view(-1)[flat] // unit]
-            parts.append((flat // n_out + s + c * k * k, order[pos.view(-1)[flat]],
-                          out_set.order[col]))
+            live = (diff <= span).nonzero().squeeze(1)
+            if live.numel() == 0:
+                break
+            flat = live if flat is None else flat[live]
+            pos, base, diff = pos[live], base[live], diff[live]
+            # diff is a multiple of unit: the coordinates of a set are multiples of its stride
+            c = zlookup[diff // unit]
+            parts.append((flat // n_out + s + c * k * k, order[pos], out_set.order[flat % n_out]))
+            pos = pos + 1
+    if not parts:
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return empty, empty, empty
     return tuple(torch.cat(p) for p in zip(*parts))
