@@ -237,3 +237,25 @@ def test_kernel_map_grouping(rng, k):
     assert torch.equal(canon(pos0, rows0), canon(pos1, rows1))
     # the first map groups on demand and then agrees with the second
     assert torch.equal(fresh.in_idx, grouped.in_idx) and torch.equal(fresh.out_idx, grouped.out_idx)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("transposed", [False, True])
+def test_parent_map_equals_direct_lookup(rng, stride, transposed):
+    """k=2 between strides u and 2u: the parent look-up finds exactly the pairs of a look-up of
+    every offset, also where some coarse cells are missing."""
+    from minkunext.sparse.kernel_map import _pairs_checked, build_kernel_map
+    x = random_cells(rng, (60, 1, 45), stride=stride, channels=1)
+    coarse = x.manager.downsample(x.cset, 2)
+    keep = torch.arange(len(coarse)) % 3 != 0  # drop a third: their fine cells find no parent
+    coarse = x.manager.new_set(coarse.coords[keep], coarse.stride)
+    in_set, out_set = (coarse, x.cset) if transposed else (x.cset, coarse)
+    kmap = build_kernel_map(in_set, out_set, 2, 1, transposed)
+    offs = kernel_offsets(2) * stride * (-1 if transposed else 1)
+    ref = _pairs_checked(in_set, out_set, offs)
+    kidx = torch.repeat_interleave(torch.arange(8), torch.tensor(kmap.counts))
+
+    def canon(kk, i, o):
+        return torch.sort((kk * 10**6 + o) * 10**6 + i).values
+    assert 0 < kmap.num_pairs < len(x)
+    assert torch.equal(canon(kidx, kmap.in_idx, kmap.out_idx), canon(*ref))

@@ -123,7 +123,10 @@ def build_kernel_map(in_set: CoordinateSet, out_set: CoordinateSet, kernel_size:
         return KernelMap(rows, rows, [n_out], [True], n_out, n_out)
     manager = in_set.manager
     reach = int(offs.abs().max()) + max(in_set.stride, out_set.stride)
-    if reach >= manager.pad:
+    if k == 2 and dilation == 1 and (in_set.stride == 2 * out_set.stride if transposed
+                                     else out_set.stride == 2 * in_set.stride):
+        kidx, in_idx, out_idx = _pairs_parent(in_set, out_set, transposed, unit)
+    elif reach >= manager.pad:
         kidx, in_idx, out_idx = _pairs_checked(in_set, out_set, offs)
     elif dilation == 1 and k > 1 and in_set is out_set and k % 2 == 1 and not transposed:
         # submanifold: offsets i and k^3-1-i are opposite, so their pairs are each other's
@@ -177,6 +180,21 @@ def _pairs_linear(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Ten
         found = in_set.lookup_keys(q.reshape(-1)).view(q.shape)
         parts.append(_match(torch.arange(s, s + q.shape[0], device=offs.device), found))
     return tuple(torch.cat(p) for p in zip(*parts))
+
+
+def _pairs_parent(in_set: CoordinateSet, out_set: CoordinateSet, transposed: bool, unit: int):
+    """k=2 between strides u and 2u: a fine cell f pairs with one coarse cell only, its parent
+    ``floor(f / 2u) * 2u``, through kernel index ``a + 2b + 4c`` with ``(a, b, c) = (f - parent) / u``."""
+    fine, coarse = (out_set, in_set) if transposed else (in_set, out_set)
+    cells = fine.coords[fine.order]  # in key order: the parents' look-up walks the keys forward
+    parent = cells.clone()
+    parent[:, 1:] = torch.div(parent[:, 1:], 2 * unit, rounding_mode="floor") * (2 * unit)
+    bits = torch.div(cells[:, 1:] - parent[:, 1:], unit, rounding_mode="floor")
+    kidx = bits[:, 0] + 2 * bits[:, 1] + 4 * bits[:, 2]
+    found = coarse.lookup(parent)
+    hit = (found >= 0).nonzero().squeeze(1)
+    kidx, found, rows = kidx[hit], found[hit], fine.order[hit]
+    return (kidx, found, rows) if transposed else (kidx, rows, found)
 
 
 def _pairs_columns(in_set: CoordinateSet, out_set: CoordinateSet, offs: torch.Tensor, k: int,
