@@ -94,6 +94,8 @@ def test_gradcheck(rng, kind, k, stride):
     with torch.no_grad():
         assert torch.allclose(sparse_conv(feats, weight, kmap, bias),
                               sparse_conv(feats, weight, kmap) + bias, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"bias: expected 3 elements .*got shape \(4,\)"):
+        sparse_conv(feats, weight, kmap, torch.zeros(4, dtype=torch.float64))
 
 
 def test_backward_matches_dense_autograd(rng):

@@ -329,4 +329,7 @@ def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
     """Apply a kernel map with weights [K, Cin, Cout] to features [N_in, Cin] -> [N_out, Cout],
     plus ``bias`` [Cout] (any shape of Cout elements) in every output row (in the autocast dtype
     under ``torch.autocast``, see the module docstring)."""
+    if bias is not None and bias.numel() != weight.shape[2]:
+        raise ValueError(f"bias: expected {weight.shape[2]} elements (the kernel's output "
+                         f"channels), got shape {tuple(bias.shape)}")
     return SparseConvFunction.apply(feats, weight, kmap, autocast_dtype(feats, weight), bias)
