@@ -31,13 +31,17 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-@pytest.fixture(params=["offsets", "dense", "dense-blocks"])
+@pytest.fixture(params=["offsets", "dense", "dense-blocks", "summed"])
 def conv_path(request, monkeypatch):
     """Runs a test once per implementation of a convolution with K > 1: per-offset gathers, GEMMs
     and scatters; the dense GEMM (normally only for K x Cin <= _TABLE_WIDTH) on the whole matrix;
-    and the same in blocks of 16 output rows (pairs sorted by output row)."""
+    the same in blocks of 16 output rows (pairs sorted by output row); and the summed forward
+    (normally CPU bf16 / fp16 only) in every dtype, in blocks of a few output rows."""
     f = "minkunext.sparse.functional."
-    monkeypatch.setattr(f + "_TABLE_WIDTH", 0 if request.param == "offsets" else 1 << 30)
+    monkeypatch.setattr(f + "_TABLE_WIDTH", 1 << 30 if request.param.startswith("dense") else 0)
+    monkeypatch.setattr(f + "_BAG_ALWAYS", request.param == "summed")
+    if request.param == "summed":
+        monkeypatch.setattr(f + "_BAG_ELEMENTS", 1 << 9)
     if request.param == "dense-blocks":
         monkeypatch.setattr(f + "_TABLE_WHOLE", 0)
         monkeypatch.setattr(f + "_TABLE_ROWS", 16)

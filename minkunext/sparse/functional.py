@@ -12,13 +12,15 @@ On CPU, bf16 / fp16 GEMMs run in oneDNN, which compiles a kernel for every new s
 more than most per-offset GEMMs take) and keeps about a thousand; the per-offset pair counts change
 with every batch. In those dtypes the row count of every GEMM is therefore one of a few sizes
 (256, 384, 512, 768, 1024, ...): gathers go into zero-padded buffers and the full-tensor products
-of the centre offset are done in fixed-size blocks.
+of the centre offset are done in fixed-size blocks. Their forward sums each output row's products
+with one ``embedding_bag`` (see ``_conv_forward_bag``) instead of a scatter per offset.
 """
 from __future__ import annotations
 
 from typing import Iterator, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 
 from .kernel_map import KernelMap
 
@@ -227,6 +229,112 @@ _TABLE_ROWS = 4096  # output rows per block (a bucket size: see _bucket) ...
 _TABLE_WHOLE = 1 << 23  # ... unless the whole [N_out, K x Cin] has at most this many elements
 
 
+# ---- the summed forward (CPU bf16 / fp16): products of every pair, one embedding_bag sum -------
+# Per output row block, the products of all its pairs go into one buffer Z (offset by offset, in
+# GEMM chunks as above) and a single embedding_bag sums each row's products in fp32. On CPU this
+# replaces the per-offset index_add_ (a scalar loop for bf16) and reads and writes the output once.
+_BAG_ELEMENTS = 1 << 27  # elements of Z at most (256 MB in bf16): more output rows -> row blocks
+_BAG_ALWAYS = False  # tests: every dtype and device takes the summed forward
+
+
+def _uses_bag(feats: torch.Tensor, weight: torch.Tensor) -> bool:
+    return _BAG_ALWAYS or (_uses_buckets(feats) and weight.shape[0] > 1)
+
+
+def _bag_block_rows(kmap: KernelMap, cout: int) -> int:
+    per_row = max(kmap.num_pairs, 1) / max(kmap.num_out, 1)
+    if kmap.num_pairs * cout <= _BAG_ELEMENTS:
+        return max(kmap.num_out, 1)
+    rows = max(1, int(_BAG_ELEMENTS / (per_row * cout)))
+    return 1 << (rows.bit_length() - 1)  # a power of two: fewer distinct plans per map
+
+
+def _padded(m: int, rows: int, buckets: bool) -> int:
+    """Rows of Z that the products of m pairs take: chunks of ``rows``, the last bucket-padded."""
+    if not buckets or m == 0:
+        return m
+    rest = m % rows
+    return m - rest + (_bucket(rest) if rest else 0)
+
+
+def _bag_plan(kmap: KernelMap, block: int, rows: int, buckets: bool):
+    """Per block of output rows: (start, stop, pieces (offset, first pair, end pair, first Z row,
+    identity), Z rows, Z row of each pair sorted by output row, bag starts)."""
+    n = kmap.num_out
+    device = kmap.in_idx.device
+    starts = [0]
+    for c in kmap.counts:
+        starts.append(starts[-1] + c)
+    edges = list(range(0, n, block)) + [n]
+    cut = [None] * len(kmap.counts)
+    if len(edges) > 2:
+        et = torch.tensor(edges, device=device)
+        cut = [(torch.searchsorted(kmap.out_idx[starts[i]:starts[i + 1]], et) + starts[i]).tolist()
+               if c else None for i, c in enumerate(kmap.counts)]
+    plan = []
+    for b in range(len(edges) - 1):
+        s, e = edges[b], edges[b + 1]
+        pieces, firsts, zfirst, lens = [], [], [], []
+        z = 0
+        for i, c in enumerate(kmap.counts):
+            if not c:
+                continue
+            lo, hi = (starts[i], starts[i + 1]) if cut[i] is None else (cut[i][b], cut[i][b + 1])
+            if hi <= lo:
+                continue
+            ident = kmap.identity[i]
+            pieces.append((i, lo, hi, z, ident))
+            firsts.append(lo)
+            zfirst.append(z)
+            lens.append(hi - lo)
+            z += hi - lo if ident else _padded(hi - lo, rows, buckets)
+        lens_t = torch.tensor(lens, device=device)
+        pair = torch.cat([torch.arange(lo, hi, device=device) for _, lo, hi, _, _ in pieces])
+        zrow = pair + torch.repeat_interleave(torch.tensor(zfirst, device=device) -
+                                              torch.tensor(firsts, device=device), lens_t)
+        outs = (kmap.out_idx[pair] - s).to(torch.int32)
+        order = torch.sort(outs, stable=True).indices
+        bag = torch.zeros(e - s, dtype=torch.long, device=device)
+        bag[1:] = torch.cumsum(torch.bincount(outs.long(), minlength=e - s), 0)[:-1]
+        plan.append((s, e, pieces, z, zrow[order], bag))
+    return plan
+
+
+def _conv_forward_bag(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
+                      bias: Optional[torch.Tensor], buckets: bool) -> torch.Tensor:
+    cout = weight.shape[2]
+    if kmap.num_pairs == 0:
+        return _start(feats, weight, kmap, bias)
+    width = max(weight.shape[1], cout)
+    rows = _bucket_rows(width) if buckets else _chunk_rows(width)
+    block = _bag_block_rows(kmap, cout)
+    plan = kmap.derived(("bag", block, rows, buckets), lambda: _bag_plan(kmap, block, rows, buckets))
+    out = None if len(plan) == 1 else feats.new_empty(kmap.num_out, cout)
+    for s, e, pieces, zrows, idx, bag in plan:
+        z_buf = feats.new_empty(zrows, cout)
+        for i, lo, hi, z, ident in pieces:
+            if ident:  # rows s..e map onto themselves: no gather
+                if buckets:
+                    _mm_rows(z_buf[z:z + e - s], feats[s:e], weight[i], rows, accumulate=False)
+                else:
+                    torch.mm(feats[s:e], weight[i], out=z_buf[z:z + e - s])
+                continue
+            for c in range(lo, hi, rows):
+                m = min(rows, hi - c)
+                a = _gather(feats, kmap.in_idx[c:c + m]) if buckets else \
+                    feats.index_select(0, kmap.in_idx[c:c + m])
+                torch.mm(a, weight[i], out=z_buf[z:z + a.shape[0]])
+                z += a.shape[0]
+        with torch.autocast(feats.device.type, enabled=False):  # sum in the products' dtype
+            y = F.embedding_bag(idx, z_buf, bag, mode="sum")
+        if bias is not None:
+            y += bias.reshape(1, -1)
+        if out is None:
+            return y
+        out[s:e] = y
+    return out
+
+
 def _uses_table(weight: torch.Tensor) -> bool:
     return weight.shape[0] > 1 and weight.shape[0] * weight.shape[1] <= _TABLE_WIDTH
 
@@ -300,6 +408,8 @@ class SparseConvFunction(torch.autograd.Function):
         ctx.kmap = kmap
         if _uses_table(weight):
             return _conv_forward_table(feats, weight, kmap, bias, _uses_buckets(feats))
+        if _uses_bag(feats, weight):
+            return _conv_forward_bag(feats, weight, kmap, bias, _uses_buckets(feats))
         if _uses_buckets(feats):
             return _conv_forward_buckets(feats, weight, kmap, bias)
         return _conv_forward(feats, weight, kmap, bias)

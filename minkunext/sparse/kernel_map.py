@@ -14,7 +14,7 @@ Layout (as MinkowskiEngine 0.5.4 stores kernels, so the authors' checkpoints loa
 """
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, Hashable, List, Optional, Tuple
 
 import torch
 
@@ -46,6 +46,7 @@ class KernelMap:
         self._pairs = (in_idx, out_idx)
         self._kidx = kidx
         self._dense: Dict[int, Tuple[torch.Tensor, torch.Tensor, List[int]]] = {}
+        self._derived: Dict[Hashable, object] = {}
 
     def _grouped(self) -> Tuple[torch.Tensor, torch.Tensor]:
         if self._kidx is not None:
@@ -94,6 +95,13 @@ class KernelMap:
             cached = (pos, rows, bounds)
             self._dense[block_rows] = cached
         return cached
+
+    def derived(self, key: Hashable, build: Callable[[], object]):
+        """A layout derived from this map (e.g. a convolution's plan), built once per ``key``."""
+        value = self._derived.get(key)
+        if value is None:
+            value = self._derived[key] = build()
+        return value
 
     def groups(self):
         """Yield (kernel index, in rows, out rows, is identity) for every non-empty offset."""
