@@ -202,20 +202,36 @@ def _conv_backward_buckets(grad_out: torch.Tensor, feats: torch.Tensor, weight: 
     grad_w: Optional[torch.Tensor] = (torch.zeros_like(weight, dtype=weight_dtype)
                                       if need_w else None)
     rows = _bucket_rows(max(weight.shape[1], weight.shape[2]))
+    # the input gradient summed like the forward (one embedding_bag) when its products fit at once
+    summed = (need_x and _uses_bag(feats, weight) and
+              0 < kmap.num_pairs * weight.shape[1] <= _BAG_ELEMENTS)
+    if summed:
+        zrows, idx, bag = kmap.derived(("bag-input", rows), lambda: _bag_input_plan(kmap, rows))
+        z_buf, z = feats.new_empty(zrows, weight.shape[1]), 0
+        grad_x = None
     for i, in_idx, out_idx, ident in _chunks(kmap, rows):
         if ident:
             if need_w:  # padding rows are zero in both blocks: they add nothing
                 for (_, _, x), (_, _, g) in zip(_blocks(feats, rows), _blocks(grad_out, rows)):
                     grad_w[i].add_(torch.mm(x.t(), g))
-            if need_x:
+            if summed:
+                _mm_rows(z_buf[z:z + kmap.num_out], grad_out, weight[i].t(), rows, accumulate=False)
+                z += kmap.num_out
+            elif need_x:
                 _mm_rows(grad_x, grad_out, weight[i].t(), rows, accumulate=True)
             continue
         m = in_idx.numel()
         g = _gather(grad_out, out_idx)
         if need_w:
             grad_w[i].add_(torch.mm(_gather(feats, in_idx).t(), g))
-        if need_x:
+        if summed:
+            torch.mm(g, weight[i].t(), out=z_buf[z:z + g.shape[0]])
+            z += g.shape[0]
+        elif need_x:
             grad_x.index_add_(0, in_idx, torch.mm(g, weight[i].t())[:m])
+    if summed:
+        with torch.autocast(feats.device.type, enabled=False):
+            grad_x = F.embedding_bag(idx, z_buf, bag, mode="sum")
     return grad_x, grad_w
 
 
@@ -298,6 +314,30 @@ def _bag_plan(kmap: KernelMap, block: int, rows: int, buckets: bool):
         bag[1:] = torch.cumsum(torch.bincount(outs.long(), minlength=e - s), 0)[:-1]
         plan.append((s, e, pieces, z, zrow[order], bag))
     return plan
+
+
+def _bag_input_plan(kmap: KernelMap, rows: int):
+    """For the input gradient: (Z rows, Z row of each pair sorted by input row, bag starts) with
+    Z laid out as the bucketed backward computes it (offset by offset, chunks of ``rows``)."""
+    device = kmap.in_idx.device
+    zfirst, firsts, lens = [], [], []
+    z = start = 0
+    for i, c in enumerate(kmap.counts):
+        if c:
+            zfirst.append(z)
+            firsts.append(start)
+            lens.append(c)
+            z += c if kmap.identity[i] else _padded(c, rows, True)
+        start += c
+    pair = torch.arange(kmap.num_pairs, device=device)
+    zrow = pair + torch.repeat_interleave(torch.tensor(zfirst, device=device) -
+                                          torch.tensor(firsts, device=device),
+                                          torch.tensor(lens, device=device))
+    ins = kmap.in_idx.to(torch.int32)
+    order = torch.sort(ins, stable=True).indices
+    bag = torch.zeros(kmap.num_in, dtype=torch.long, device=device)
+    bag[1:] = torch.cumsum(torch.bincount(kmap.in_idx, minlength=kmap.num_in), 0)[:-1]
+    return z, zrow[order], bag
 
 
 def _conv_forward_bag(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
