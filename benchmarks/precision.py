@@ -23,15 +23,12 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import machine_line  # noqa: E402
 
 
-def _embed_all(model, root: Path, area, precision: str):
-    from minkunext import embed_clouds
+def _evaluated_clouds(root: Path, area) -> list:
+    """Every submap the area's protocol evaluates, read once."""
     from minkunext.data.pnv import build_evaluation_sets, read_submaps
     db_sets, q_sets = build_evaluation_sets(root, area)
     paths = sorted({e["query"] for d in db_sets + q_sets for e in d.values()})
-    clouds, _, _ = read_submaps([root / p for p in paths], area.points_per_submap, False)
-    t0 = time.perf_counter()
-    desc = embed_clouds(model, clouds, batch_size=16, progress=False, precision=precision)
-    return desc, time.perf_counter() - t0
+    return read_submaps([root / p for p in paths], area.points_per_submap, False)[0]
 
 
 def main() -> None:
@@ -62,11 +59,14 @@ def main() -> None:
     print(f"model {ckpt}: {sum(p.numel() for p in model.parameters()):,} parameters; town {town}")
 
     # descriptors of every evaluated submap, twice in each precision (interleaved), timed
+    from minkunext import embed_clouds
+    clouds = _evaluated_clouds(town, area)
     times = {"fp32": [], "bf16": []}
     desc = {}
     for prec in ("fp32", "bf16", "fp32", "bf16"):
-        desc[prec], t = _embed_all(model, town, area, prec)
-        times[prec].append(t)
+        t0 = time.perf_counter()
+        desc[prec] = embed_clouds(model, clouds, batch_size=16, progress=False, precision=prec)
+        times[prec].append(time.perf_counter() - t0)
     a, b = desc["fp32"], desc["bf16"]
     cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
     n = len(a)

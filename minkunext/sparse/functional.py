@@ -273,71 +273,57 @@ def _padded(m: int, rows: int, buckets: bool) -> int:
     return m - rest + (_bucket(rest) if rest else 0)
 
 
-def _bag_plan(kmap: KernelMap, block: int, rows: int, buckets: bool):
-    """Per block of output rows: (start, stop, pieces (offset, first pair, end pair, first Z row,
-    identity), Z rows, Z row of each pair sorted by output row, bag starts)."""
-    n = kmap.num_out
+def _pieces_zrows(kmap: KernelMap, bounds, rows: int, buckets: bool):
+    """Z layout of the pairs [lo, hi) of each offset (``bounds[i]``, None: none): the pieces
+    (offset, lo, hi, first Z row, identity) in offset order, Z rows in all, and the pair index and
+    Z row of every pair. A piece takes its pair count, padded as its GEMM chunks write Z."""
     device = kmap.in_idx.device
-    starts = [0]
-    for c in kmap.counts:
-        starts.append(starts[-1] + c)
+    pieces, z = [], 0
+    for i, lohi in enumerate(bounds):
+        if lohi is None or lohi[1] <= lohi[0]:
+            continue
+        lo, hi = lohi
+        pieces.append((i, lo, hi, z, kmap.identity[i]))
+        z += hi - lo if kmap.identity[i] else _padded(hi - lo, rows, buckets)
+    pair = torch.cat([torch.arange(lo, hi, device=device) for _, lo, hi, _, _ in pieces])
+    shift = torch.tensor([z0 - lo for _, lo, _, z0, _ in pieces], device=device)
+    lens = torch.tensor([hi - lo for _, lo, hi, _, _ in pieces], device=device)
+    return pieces, z, pair, pair + torch.repeat_interleave(shift, lens)
+
+
+def _sum_index(keys: torch.Tensor, zrow: torch.Tensor, n: int):
+    """embedding_bag input for sums over rows 0..n-1: Z rows sorted by ``keys``, bag starts."""
+    order = torch.sort(keys.to(torch.int32), stable=True).indices
+    bag = torch.zeros(n, dtype=torch.long, device=keys.device)
+    bag[1:] = torch.cumsum(torch.bincount(keys, minlength=n), 0)[:-1]
+    return zrow[order], bag
+
+
+def _bag_plan(kmap: KernelMap, block: int, rows: int, buckets: bool):
+    """Per block of output rows: (start, stop, pieces, Z rows, Z row of each pair sorted by
+    output row, bag starts); see _pieces_zrows."""
+    n = kmap.num_out
+    whole = kmap.offset_bounds()
     edges = list(range(0, n, block)) + [n]
-    cut = [None] * len(kmap.counts)
+    cut = None
     if len(edges) > 2:
-        et = torch.tensor(edges, device=device)
-        cut = [(torch.searchsorted(kmap.out_idx[starts[i]:starts[i + 1]], et) + starts[i]).tolist()
-               if c else None for i, c in enumerate(kmap.counts)]
+        et = torch.tensor(edges, device=kmap.in_idx.device)
+        cut = [None if w is None else
+               (torch.searchsorted(kmap.out_idx[w[0]:w[1]], et) + w[0]).tolist() for w in whole]
     plan = []
     for b in range(len(edges) - 1):
         s, e = edges[b], edges[b + 1]
-        pieces, firsts, zfirst, lens = [], [], [], []
-        z = 0
-        for i, c in enumerate(kmap.counts):
-            if not c:
-                continue
-            lo, hi = (starts[i], starts[i + 1]) if cut[i] is None else (cut[i][b], cut[i][b + 1])
-            if hi <= lo:
-                continue
-            ident = kmap.identity[i]
-            pieces.append((i, lo, hi, z, ident))
-            firsts.append(lo)
-            zfirst.append(z)
-            lens.append(hi - lo)
-            z += hi - lo if ident else _padded(hi - lo, rows, buckets)
-        lens_t = torch.tensor(lens, device=device)
-        pair = torch.cat([torch.arange(lo, hi, device=device) for _, lo, hi, _, _ in pieces])
-        zrow = pair + torch.repeat_interleave(torch.tensor(zfirst, device=device) -
-                                              torch.tensor(firsts, device=device), lens_t)
-        outs = (kmap.out_idx[pair] - s).to(torch.int32)
-        order = torch.sort(outs, stable=True).indices
-        bag = torch.zeros(e - s, dtype=torch.long, device=device)
-        bag[1:] = torch.cumsum(torch.bincount(outs.long(), minlength=e - s), 0)[:-1]
-        plan.append((s, e, pieces, z, zrow[order], bag))
+        bounds = whole if cut is None else [None if c is None else (c[b], c[b + 1]) for c in cut]
+        pieces, z, pair, zrow = _pieces_zrows(kmap, bounds, rows, buckets)
+        plan.append((s, e, pieces, z) + _sum_index(kmap.out_idx[pair] - s, zrow, e - s))
     return plan
 
 
 def _bag_input_plan(kmap: KernelMap, rows: int):
     """For the input gradient: (Z rows, Z row of each pair sorted by input row, bag starts) with
     Z laid out as the bucketed backward computes it (offset by offset, chunks of ``rows``)."""
-    device = kmap.in_idx.device
-    zfirst, firsts, lens = [], [], []
-    z = start = 0
-    for i, c in enumerate(kmap.counts):
-        if c:
-            zfirst.append(z)
-            firsts.append(start)
-            lens.append(c)
-            z += c if kmap.identity[i] else _padded(c, rows, True)
-        start += c
-    pair = torch.arange(kmap.num_pairs, device=device)
-    zrow = pair + torch.repeat_interleave(torch.tensor(zfirst, device=device) -
-                                          torch.tensor(firsts, device=device),
-                                          torch.tensor(lens, device=device))
-    ins = kmap.in_idx.to(torch.int32)
-    order = torch.sort(ins, stable=True).indices
-    bag = torch.zeros(kmap.num_in, dtype=torch.long, device=device)
-    bag[1:] = torch.cumsum(torch.bincount(kmap.in_idx, minlength=kmap.num_in), 0)[:-1]
-    return z, zrow[order], bag
+    _, z, pair, zrow = _pieces_zrows(kmap, kmap.offset_bounds(), rows, True)
+    return (z,) + _sum_index(kmap.in_idx[pair], zrow, kmap.num_in)
 
 
 def _conv_forward_bag(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,

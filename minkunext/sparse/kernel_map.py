@@ -45,7 +45,6 @@ class KernelMap:
         self.num_out = num_out
         self._pairs = (in_idx, out_idx)
         self._kidx = kidx
-        self._dense: Dict[int, Tuple[torch.Tensor, torch.Tensor, List[int]]] = {}
         self._derived: Dict[Hashable, object] = {}
 
     def _grouped(self) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -75,8 +74,7 @@ class KernelMap:
         bounds). ``block_rows`` 0: in map order, bounds [0, num_pairs]; else ordered by output row
         with ``bounds[j]`` the first pair of output row block ``j`` (blocks of ``block_rows``
         rows; the last entry is num_pairs). Built on first use and kept with the map."""
-        cached = self._dense.get(block_rows)
-        if cached is None:
+        def build():
             k = len(self.counts)
             rows, out_idx = self._pairs
             device = rows.device
@@ -92,9 +90,9 @@ class KernelMap:
                 bounds = torch.searchsorted(pos, edges.clamp(max=self.num_out * k)).tolist()
             else:
                 bounds = [0, self.num_pairs]
-            cached = (pos, rows, bounds)
-            self._dense[block_rows] = cached
-        return cached
+            return pos, rows, bounds
+
+        return self.derived(("dense", block_rows), build)
 
     def derived(self, key: Hashable, build: Callable[[], object]):
         """A layout derived from this map (e.g. a convolution's plan), built once per ``key``."""
@@ -103,13 +101,19 @@ class KernelMap:
             value = self._derived[key] = build()
         return value
 
+    def offset_bounds(self) -> List[Optional[Tuple[int, int]]]:
+        """(first pair, end pair) of each offset in the grouped pairs, None where it has none."""
+        bounds, start = [], 0
+        for n in self.counts:
+            bounds.append((start, start + n) if n else None)
+            start += n
+        return bounds
+
     def groups(self):
         """Yield (kernel index, in rows, out rows, is identity) for every non-empty offset."""
-        start = 0
-        for i, n in enumerate(self.counts):
-            if n:
-                yield i, self.in_idx[start:start + n], self.out_idx[start:start + n], self.identity[i]
-            start += n
+        for i, b in enumerate(self.offset_bounds()):
+            if b is not None:
+                yield i, self.in_idx[b[0]:b[1]], self.out_idx[b[0]:b[1]], self.identity[i]
 
 
 def build_kernel_map(in_set: CoordinateSet, out_set: CoordinateSet, kernel_size: int,
