@@ -86,6 +86,7 @@ def test_conv_under_autocast_in_chunks(rng, monkeypatch, kind):
     """Small chunks: offsets split into several GEMMs, the centre offset's product in full blocks
     plus a padded tail (CPU bf16 pads every GEMM's row count to one of a few sizes)."""
     monkeypatch.setattr(functional, "_CHUNK_ELEMENTS", 1 << 12)  # 256 rows a chunk
+    monkeypatch.setattr(functional, "_BACKWARD_CHUNK_ELEMENTS", 1 << 12)
     _check_kind(rng, kind, BF16, (700, 500))
 
 

@@ -29,6 +29,10 @@ _AUTOCAST_ELIGIBLE = (torch.float32, torch.float16, torch.bfloat16)
 # Transient gather / product buffers hold at most this many elements (rows are processed in chunks).
 _CHUNK_ELEMENTS = 1 << 20
 
+# The same for the bucketed backward (CPU bf16 / fp16), whose weight-gradient GEMMs reduce over
+# the rows of a chunk: longer chunks run them faster.
+_BACKWARD_CHUNK_ELEMENTS = 1 << 22
+
 # Smallest padded GEMM row count (CPU bf16 / fp16).
 _MIN_ROWS = 256
 
@@ -44,8 +48,8 @@ def autocast_dtype(*tensors: torch.Tensor) -> Optional[torch.dtype]:
     return torch.get_autocast_dtype(device)
 
 
-def _chunk_rows(width: int) -> int:
-    return max(_MIN_ROWS, _CHUNK_ELEMENTS // max(width, 1))
+def _chunk_rows(width: int, elements: int = 0) -> int:
+    return max(_MIN_ROWS, (elements or _CHUNK_ELEMENTS) // max(width, 1))
 
 
 def _chunks(kmap: KernelMap, rows: int):
@@ -128,9 +132,9 @@ def _bucket(m: int) -> int:
     return p * 3 // 4 if m <= p * 3 // 4 else p
 
 
-def _bucket_rows(width: int) -> int:
+def _bucket_rows(width: int, elements: int = 0) -> int:
     """Chunk rows for the bucketed path: the largest bucket <= the plain chunk size."""
-    rows = _chunk_rows(width)
+    rows = _chunk_rows(width, elements)
     p = 1 << (rows.bit_length() - 1)
     return p * 3 // 2 if p * 3 // 2 <= rows else p
 
@@ -201,7 +205,7 @@ def _conv_backward_buckets(grad_out: torch.Tensor, feats: torch.Tensor, weight: 
     grad_x: Optional[torch.Tensor] = torch.zeros_like(feats) if need_x else None
     grad_w: Optional[torch.Tensor] = (torch.zeros_like(weight, dtype=weight_dtype)
                                       if need_w else None)
-    rows = _bucket_rows(max(weight.shape[1], weight.shape[2]))
+    rows = _bucket_rows(max(weight.shape[1], weight.shape[2]), _BACKWARD_CHUNK_ELEMENTS)
     # the input gradient summed like the forward (one embedding_bag) when its products fit at once
     summed = (need_x and _uses_bag(feats, weight) and
               0 < kmap.num_pairs * weight.shape[1] <= _BAG_ELEMENTS)
