@@ -263,23 +263,36 @@ def test_own_checkpoint_roundtrip(tmp_path):
         load_pretrained(tmp_path / "missing.pt")
 
 
-def test_gem_gradients_equal_autograd_pow():
-    """GeM's fused clamp-pow backward equals autograd through ``clamp(x, eps).pow(p)``."""
+@pytest.mark.parametrize("block", [None, 3 * 5])
+def test_gem_gradients_equal_autograd_pow(monkeypatch, block):
+    """GeM's fused clamp-pow-mean (per segment, in blocks of rows: whole, or 3 rows) and its
+    backward equal autograd through ``clamp(x, eps).pow(p).mean(0)`` per segment."""
     import torch
-    from minkunext.models.gem import _ClampPow
+    from minkunext.models import gem
+    if block:
+        monkeypatch.setattr(gem, "_BLOCK_ELEMENTS", block)
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(64, 5, dtype=torch.float64, generator=gen)
     x[0, 0] = 1e-9  # below eps: clamped, no gradient
     p = torch.tensor([2.7], dtype=torch.float64, requires_grad=True)
     x.requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda a, b: _ClampPow.apply(a, b, 1e-6), (x, p))
-    g = torch.randn(64, 5, dtype=torch.float64, generator=gen)
-    (_ClampPow.apply(x, p, 1e-6) * g).sum().backward()
-    fused = (x.grad.clone(), p.grad.clone())
+
+    def fused(a, b):
+        return gem._ClampPowMean.apply(b, 1e-6, torch.float64, a[:40], a[40:])
+
+    def plain(a, b):
+        return torch.stack([s.clamp(min=1e-6).pow(b).mean(0) for s in (a[:40], a[40:])])
+    assert torch.autograd.gradcheck(fused, (x, p))
+    g = torch.randn(2, 5, dtype=torch.float64, generator=gen)
+    out = fused(x, p)
+    (out * g).sum().backward()
+    got = (out.detach(), x.grad.clone(), p.grad.clone())
     x.grad = p.grad = None
-    (x.clamp(min=1e-6).pow(p) * g).sum().backward()
-    assert torch.allclose(fused[0], x.grad, atol=1e-12) and torch.allclose(fused[1], p.grad, atol=1e-12)
-    assert fused[0][0, 0] == 0
+    ref = plain(x, p)
+    (ref * g).sum().backward()
+    assert torch.allclose(got[0], ref, rtol=1e-12, atol=0)
+    assert torch.allclose(got[1], x.grad, atol=1e-12) and torch.allclose(got[2], p.grad, atol=1e-12)
+    assert got[1][0, 0] == 0 and float(got[1].abs().max()) > 0 and float(got[2].abs()) > 0
 
 
 def test_initialisation_as_released():

@@ -1,10 +1,13 @@
 """Generalised-mean (GeM) pooling of a SparseTensor, one descriptor per batch item."""
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
+from torch.nn import functional as F
 
-from ..sparse import SparseTensor, global_avg_pool
+from ..sparse import SparseTensor
 from ..sparse.nn import batch_count_list, batch_segments
 
 # Inference raises and sums rows in blocks of at most this many elements (cache-sized temporaries
@@ -12,29 +15,59 @@ from ..sparse.nn import batch_count_list, batch_segments
 _BLOCK_ELEMENTS = 1 << 18
 
 
-class _ClampPow(torch.autograd.Function):
-    """``clamp(x, eps) ** p`` for a learnable scalar ``p``: one pow forward, one log backward
-    (autograd's pow would recompute x^p and x^(p-1) in backward)."""
+def _row_blocks(seg: torch.Tensor):
+    """(start, stop) over the rows of ``seg``: cache-sized blocks on the CPU, one block elsewhere."""
+    n = seg.shape[0]
+    rows = max(1, _BLOCK_ELEMENTS // max(seg.shape[1], 1)) if seg.device.type == "cpu" else n
+    return [(s, min(s + rows, n)) for s in range(0, n, rows)]
+
+
+class _ClampPowMean(torch.autograd.Function):
+    """Per segment (the rows of one batch item): the mean over its rows of ``clamp(x, eps) ** p``
+    -> [segments, C], for a learnable scalar ``p``, computed in ``dtype`` (fp32 for bf16 / fp16
+    rows). Block by block of rows: no full-size temporary but the powers, which backward reuses
+    (one pow forward, one log backward; the per-row gradient of a mean is one row per item)."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, p: torch.Tensor, eps: float) -> torch.Tensor:
-        base = x.clamp(min=eps)
-        y = base.pow(p)
-        ctx.save_for_backward(base, y, p)
-        ctx.eps = eps
-        return y
+    def forward(ctx, p: torch.Tensor, eps: float, dtype: torch.dtype,
+                *segs: torch.Tensor) -> torch.Tensor:
+        powers, means = [], []
+        for seg in segs:
+            y = seg.new_empty(seg.shape, dtype=dtype)
+            total = y.new_zeros(seg.shape[1])
+            for s, e in _row_blocks(seg):
+                torch.pow(seg[s:e].to(dtype).clamp(min=eps), p, out=y[s:e])
+                total += y[s:e].sum(0)
+            means.append(total / max(seg.shape[0], 1))
+            powers.append(y)
+        ctx.eps, ctx.dtype, ctx.num = eps, dtype, len(segs)
+        ctx.save_for_backward(p, *segs, *powers)
+        return torch.stack(means)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        base, y, p = ctx.saved_tensors
-        gy = grad * y
-        grad_x = grad_p = None
-        if ctx.needs_input_grad[0]:
-            grad_x = gy * p / base
-            grad_x = grad_x.masked_fill_(base <= ctx.eps, 0.0) if base.numel() else grad_x
-        if ctx.needs_input_grad[1]:
-            grad_p = (gy * base.log()).sum().reshape(p.shape)
-        return grad_x, grad_p, None
+        p, *rest = ctx.saved_tensors
+        segs, powers = rest[:ctx.num], rest[ctx.num:]
+        need_p = ctx.needs_input_grad[0]
+        grad_p = torch.zeros((), dtype=ctx.dtype, device=grad.device) if need_p else None
+        grads = []
+        for i, (seg, y) in enumerate(zip(segs, powers)):
+            need_x = ctx.needs_input_grad[3 + i]
+            g = grad[i].to(ctx.dtype) / max(seg.shape[0], 1)  # d mean / d row: the same every row
+            gx = torch.empty_like(seg) if need_x else None
+            ylog = y.new_zeros(seg.shape[1]) if need_p else None
+            for s, e in _row_blocks(seg):
+                xb = seg[s:e].to(ctx.dtype)
+                if need_p:
+                    ylog += (y[s:e] * xb.clamp(min=ctx.eps).log_()).sum(0)
+                if need_x:  # p x^(p-1) = p y / x where x > eps; 0 where clamped (y / inf)
+                    gx[s:e] = torch.div(y[s:e], F.threshold(xb, ctx.eps, math.inf)).mul_(g * p)
+            if need_p:
+                grad_p += (ylog * g).sum()
+            grads.append(gx)
+        if need_p:
+            grad_p = grad_p.to(p.dtype).reshape(p.shape)
+        return (grad_p, None, None, *grads)
 
 
 class GeM(nn.Module):
@@ -57,11 +90,11 @@ class GeM(nn.Module):
         feats = x.feats
         if not (torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad)):
             return self._inference(x, float(self.p))
-        if feats.dtype in (torch.float16, torch.bfloat16):
-            feats = feats.float()
-        p = self.p.to(feats.dtype)  # a bf16 model's p, raised in fp32 too
-        powered = _ClampPow.apply(feats, p, self.eps)
-        return global_avg_pool(x.replace(powered)).pow(1.0 / p)
+        low = feats.dtype in (torch.float16, torch.bfloat16)
+        dtype = torch.float32 if low else feats.dtype
+        p = self.p.to(dtype)  # a bf16 model's p, raised in fp32 too
+        means = _ClampPowMean.apply(p, self.eps, dtype, *batch_segments(x, feats))
+        return means.pow(1.0 / p)
 
     def _inference(self, x: SparseTensor, p: float) -> torch.Tensor:
         """No gradient: per item, blocks of rows copied to the compute dtype, clamped and raised
