@@ -179,8 +179,8 @@ def test_norms_compute_in_fp32_under_autocast(rng, norm_cls):
 @pytest.mark.parametrize("norm_cls", [BatchNorm, LayerNorm])
 def test_norms_in_low_precision_inference_match_the_fp32_path(rng, norm_cls, monkeypatch):
     """Eval mode without gradients: the norm takes bf16 features directly (no fp32 copy) and
-    gives the fp32 computation within one bf16 step; in training mode, or with gradients on, it
-    keeps the fp32 path."""
+    gives the fp32 computation within one bf16 step; in training mode, or with gradients on,
+    BatchNorm keeps the fp32 path and LayerNorm the mixed-dtype one."""
     import minkunext.sparse.nn as snn
     torch.manual_seed(0)
     x = random_cells(rng, (200, 150), dtype=torch.float32, channels=16)
@@ -203,11 +203,13 @@ def test_norms_in_low_precision_inference_match_the_fp32_path(rng, norm_cls, mon
     one_step = torch.finfo(BF16).eps * ref.abs()  # >= the bf16 spacing at |ref|
     assert bool(((got.float() - ref.to(BF16).float()).abs() <= one_step).all())
     with autocast():
-        norm(x.replace(feats.clone().requires_grad_(True)))  # gradients on: the fp32 path
+        norm(x.replace(feats.clone().requires_grad_(True)))  # gradients on
     norm.train()
     with torch.no_grad(), autocast():
-        norm(x.replace(feats))  # training mode (e.g. stage 1 of a multistaged step): fp32 path
-    assert copies == [BF16, BF16]
+        norm(x.replace(feats))  # training mode (e.g. stage 1 of a multistaged step)
+    # BatchNorm: the fp32 path in both; LayerNorm (no running statistics) on the CPU: the
+    # mixed-dtype kernels, its parameter gradients summed in fp32 (the test above)
+    assert copies == ([] if norm_cls is LayerNorm else [BF16, BF16])
 
 
 def test_pooling_and_gem_return_fp32_under_autocast(rng):

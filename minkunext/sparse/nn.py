@@ -2,10 +2,11 @@
 
 Under ``torch.autocast`` the norms and the average pooling compute in fp32 (statistics, sums and
 the norms' parameter gradients in fp32; CPU's native bf16 LayerNorm backward is not accurate enough
-for the weight and bias gradients); in inference (eval mode, no gradient) the norms take the low
-precision features directly and accumulate in fp32 inside PyTorch's mixed-dtype kernels. Norms
-return their input's dtype, so activations, residual sums and concatenations stay in the low
-precision; pooling returns fp32.
+for the weight and bias gradients, which LayerNorm sums itself). In inference (eval mode, no
+gradient) the norms take the low precision features directly and accumulate in fp32 inside
+PyTorch's mixed-dtype kernels; on the CPU LayerNorm does so in training too. Norms return their
+input's dtype, so activations, residual sums and concatenations stay in the low precision;
+pooling returns fp32.
 """
 from __future__ import annotations
 
@@ -48,8 +49,47 @@ class BatchNorm(nn.Module):
         return x.replace(self.bn(_norm_input(self, x.feats)).to(x.feats.dtype))
 
 
+# rows of the blocks in which _MixedLayerNorm sums its parameter gradients (elements at most)
+_LN_BLOCK_ELEMENTS = 1 << 18
+
+
+class _MixedLayerNorm(torch.autograd.Function):
+    """LayerNorm of bf16 / fp16 rows [N, C] with parameters of any float dtype, output in the
+    rows' dtype: PyTorch's mixed-dtype CPU kernels for the output and the input gradient (their
+    statistics in fp32), and the weight and bias gradients summed here in fp32 over blocks of rows
+    (the kernel's own are off by 10-20 % in bf16). No fp32 copy of the rows or of the gradient."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                eps: float) -> torch.Tensor:
+        y, mean, rstd = torch.native_layer_norm(x, (x.shape[1],), weight, bias, eps)
+        ctx.save_for_backward(x, weight, bias, mean, rstd)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight, bias, mean, rstd = ctx.saved_tensors
+        grad = grad.to(x.dtype).contiguous()
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = torch.ops.aten.native_layer_norm_backward(
+                grad, x, (x.shape[1],), mean, rstd, weight, bias, [True, False, False])[0]
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            gw = torch.zeros(x.shape[1], dtype=torch.float32, device=x.device)
+            gb = torch.zeros_like(gw)
+            rows = max(1, _LN_BLOCK_ELEMENTS // max(x.shape[1], 1))
+            for s in range(0, x.shape[0], rows):
+                g = grad[s:s + rows].float()
+                gb += g.sum(0)
+                xhat = (x[s:s + rows].float() - mean[s:s + rows]).mul_(rstd[s:s + rows])
+                gw += (g * xhat).sum(0)
+            gw, gb = gw.to(weight.dtype), gb.to(bias.dtype)
+        return gx, gw, gb, None
+
+
 class LayerNorm(nn.Module):
-    """LayerNorm of each cell over its channels (eps 1e-6, learnable ``weight`` and ``bias``)."""
+    """LayerNorm of each cell over its channels (eps 1e-6, learnable ``weight`` and ``bias``).
+    bf16 / fp16 features on the CPU go through the mixed-dtype kernels (see _MixedLayerNorm)."""
 
     def __init__(self, num_features: int, eps: float = 1e-6):
         super().__init__()
@@ -58,9 +98,12 @@ class LayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(num_features))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        y = F.layer_norm(_norm_input(self, x.feats), (x.num_channels,), self.weight, self.bias,
+        f = x.feats
+        if f.dtype in (torch.bfloat16, torch.float16) and f.device.type == "cpu" and f.dim() == 2:
+            return x.replace(_MixedLayerNorm.apply(f, self.weight, self.bias, self.eps))
+        y = F.layer_norm(_norm_input(self, f), (x.num_channels,), self.weight, self.bias,
                          self.eps)
-        return x.replace(y.to(x.feats.dtype))  # (CUDA autocast runs layer_norm in fp32)
+        return x.replace(y.to(f.dtype))  # (CUDA autocast runs layer_norm in fp32)
 
 
 def no_graph(feats: torch.Tensor) -> bool:
