@@ -86,7 +86,7 @@ def test_conv_under_autocast_in_chunks(rng, monkeypatch, kind):
     """Small chunks: offsets split into several GEMMs, the centre offset's product in full blocks
     plus a padded tail (CPU bf16 pads every GEMM's row count to one of a few sizes)."""
     monkeypatch.setattr(functional, "_CHUNK_ELEMENTS", 1 << 12)  # 256 rows a chunk
-    monkeypatch.setattr(functional, "_BACKWARD_CHUNK_ELEMENTS", 1 << 12)
+    monkeypatch.setattr(functional, "_BACKWARD_CHUNK_ELEMENTS", 1 << 13)  # 512 (its own plan)
     _check_kind(rng, kind, BF16, (700, 500))
 
 
@@ -150,9 +150,11 @@ def test_tolerance_rejects_a_missing_offset(rng, kind):
 
 
 @pytest.mark.parametrize("norm_cls", [BatchNorm, LayerNorm])
-def test_norms_compute_in_fp32_under_autocast(rng, norm_cls):
+def test_norms_compute_in_fp32_under_autocast(rng, norm_cls, monkeypatch):
     """bf16 features in, bf16 out; statistics and parameter gradients as in fp32 on the same
-    values (CPU's native bf16 LayerNorm backward is off by 10-16 % in the parameter gradients)."""
+    values (CPU's native bf16 LayerNorm backward is off by 10-16 % in the parameter gradients;
+    LayerNorm sums its own in blocks of 7 rows here)."""
+    monkeypatch.setattr("minkunext.sparse.nn._LN_BLOCK_ELEMENTS", 7 * 16)
     torch.manual_seed(0)
     x = random_cells(rng, (200, 150), dtype=torch.float32, channels=16)
     feats = (x.feats * 3 + 5).to(BF16)

@@ -5,6 +5,7 @@ import math
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
 from ..sparse import SparseTensor
@@ -45,6 +46,7 @@ class _ClampPowMean(torch.autograd.Function):
         return torch.stack(means)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad: torch.Tensor):
         p, *rest = ctx.saved_tensors
         segs, powers = rest[:ctx.num], rest[ctx.num:]
@@ -93,6 +95,8 @@ class GeM(nn.Module):
         low = feats.dtype in (torch.float16, torch.bfloat16)
         dtype = torch.float32 if low else feats.dtype
         p = self.p.to(dtype)  # a bf16 model's p, raised in fp32 too
+        if x.batch_size == 0:
+            return feats.new_zeros(0, x.num_channels, dtype=dtype)
         means = _ClampPowMean.apply(p, self.eps, dtype, *batch_segments(x, feats))
         return means.pow(1.0 / p)
 

@@ -14,6 +14,7 @@ from typing import List, Optional
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
 from .functional import autocast_dtype
@@ -67,6 +68,7 @@ class _MixedLayerNorm(torch.autograd.Function):
         return y
 
     @staticmethod
+    @once_differentiable  # the statistics are saved as constants: no double backward
     def backward(ctx, grad: torch.Tensor):
         x, weight, bias, mean, rstd = ctx.saved_tensors
         grad = grad.to(x.dtype).contiguous()
