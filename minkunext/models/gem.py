@@ -9,18 +9,22 @@ from torch.autograd.function import once_differentiable
 from torch.nn import functional as F
 
 from ..sparse import SparseTensor
-from ..sparse.nn import batch_count_list, batch_segments
+from ..sparse.nn import batch_count_list, batch_segments, row_blocks
 
 # Inference raises and sums rows in blocks of at most this many elements (cache-sized temporaries
 # instead of three full-size copies of the features).
 _BLOCK_ELEMENTS = 1 << 18
 
 
+def _compute_dtype(feats: torch.Tensor) -> torch.dtype:
+    """What GeM raises and sums in: fp32 for fp16 / bf16 features, else their own dtype."""
+    return torch.float32 if feats.dtype in (torch.float16, torch.bfloat16) else feats.dtype
+
+
 def _row_blocks(seg: torch.Tensor):
     """(start, stop) over the rows of ``seg``: cache-sized blocks on the CPU, one block elsewhere."""
-    n = seg.shape[0]
-    rows = max(1, _BLOCK_ELEMENTS // max(seg.shape[1], 1)) if seg.device.type == "cpu" else n
-    return [(s, min(s + rows, n)) for s in range(0, n, rows)]
+    n, c = seg.shape
+    return row_blocks(n, c, _BLOCK_ELEMENTS if seg.device.type == "cpu" else max(n * c, 1))
 
 
 class _ClampPowMean(torch.autograd.Function):
@@ -92,8 +96,7 @@ class GeM(nn.Module):
         feats = x.feats
         if not (torch.is_grad_enabled() and (self.p.requires_grad or feats.requires_grad)):
             return self._inference(x, float(self.p))
-        low = feats.dtype in (torch.float16, torch.bfloat16)
-        dtype = torch.float32 if low else feats.dtype
+        dtype = _compute_dtype(feats)
         p = self.p.to(dtype)  # a bf16 model's p, raised in fp32 too
         if x.batch_size == 0:
             return feats.new_zeros(0, x.num_channels, dtype=dtype)
@@ -103,14 +106,12 @@ class GeM(nn.Module):
     def _inference(self, x: SparseTensor, p: float) -> torch.Tensor:
         """No gradient: per item, blocks of rows copied to the compute dtype, clamped and raised
         in place (x^3 as two multiplications) and summed; the features are never copied whole."""
-        low = x.feats.dtype in (torch.float16, torch.bfloat16)
-        dtype = torch.float32 if low else x.feats.dtype
-        rows = max(1, _BLOCK_ELEMENTS // max(x.num_channels, 1))
+        dtype = _compute_dtype(x.feats)
         means = []
         for seg in batch_segments(x, x.feats):
             total = torch.zeros(x.num_channels, dtype=dtype, device=seg.device)
-            for s in range(0, seg.shape[0], rows):
-                b = seg[s:s + rows].to(dtype, copy=True).clamp_(min=self.eps)
+            for s, e in row_blocks(seg.shape[0], x.num_channels, _BLOCK_ELEMENTS):
+                b = seg[s:e].to(dtype, copy=True).clamp_(min=self.eps)
                 if p == 3.0:
                     total += torch.mul(b, b).mul_(b).sum(0)
                 else:

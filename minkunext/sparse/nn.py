@@ -10,7 +10,7 @@ pooling returns fp32.
 """
 from __future__ import annotations
 
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -50,7 +50,13 @@ class BatchNorm(nn.Module):
         return x.replace(self.bn(_norm_input(self, x.feats)).to(x.feats.dtype))
 
 
-# rows of the blocks in which _MixedLayerNorm sums its parameter gradients (elements at most)
+def row_blocks(rows: int, width: int, elements: int) -> List[Tuple[int, int]]:
+    """(start, stop) over ``rows`` rows of ``width`` elements, at most ``elements`` a block."""
+    step = max(1, elements // max(width, 1))
+    return [(s, min(s + step, rows)) for s in range(0, rows, step)]
+
+
+# elements of the blocks in which _MixedLayerNorm sums its parameter gradients
 _LN_BLOCK_ELEMENTS = 1 << 18
 
 
@@ -79,12 +85,10 @@ class _MixedLayerNorm(torch.autograd.Function):
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             gw = torch.zeros(x.shape[1], dtype=torch.float32, device=x.device)
             gb = torch.zeros_like(gw)
-            rows = max(1, _LN_BLOCK_ELEMENTS // max(x.shape[1], 1))
-            for s in range(0, x.shape[0], rows):
-                g = grad[s:s + rows].float()
+            for s, e in row_blocks(x.shape[0], x.shape[1], _LN_BLOCK_ELEMENTS):
+                g = grad[s:e].float()
                 gb += g.sum(0)
-                xhat = (x[s:s + rows].float() - mean[s:s + rows]).mul_(rstd[s:s + rows])
-                gw += (g * xhat).sum(0)
+                gw += (g * (x[s:e].float() - mean[s:e]).mul_(rstd[s:e])).sum(0)
             gw, gb = gw.to(weight.dtype), gb.to(bias.dtype)
         return gx, gw, gb, None
 
@@ -101,7 +105,7 @@ class LayerNorm(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         f = x.feats
-        if f.dtype in (torch.bfloat16, torch.float16) and f.device.type == "cpu" and f.dim() == 2:
+        if f.dtype in (torch.bfloat16, torch.float16) and f.device.type == "cpu":
             return x.replace(_MixedLayerNorm.apply(f, self.weight, self.bias, self.eps))
         y = F.layer_norm(_norm_input(self, f), (x.num_channels,), self.weight, self.bias,
                          self.eps)
