@@ -120,7 +120,7 @@ def add_load_args(ap) -> None:
     """``--load N`` (competing busy processes) and ``--backend`` (the sparse backend)."""
     ap.add_argument("--load", type=int, default=0,
                     help="competing busy processes during the measurement (default 0: idle)")
-    ap.add_argument("--backend", choices=["auto", "torch", "cpp"], default=None,
+    ap.add_argument("--backend", choices=["auto", "torch", "cpp", "triton"], default=None,
                     help="sparse backend (default: MINKUNEXT_SPARSE_BACKEND or auto)")
 
 

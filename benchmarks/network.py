@@ -13,7 +13,7 @@ the same per-offset GEMMs as dense torch.mm (roofline). Then the bf16-vs-fp32 de
 ``--json``: every figure, per model under ``precision`` -> ``fp32`` / ``bf16``.
 Run: python benchmarks/network.py [--device cuda] [--models minkunext minkloc3dv2]
      [--precision fp32 bf16] [--threads 2] [--repeat 3] [--json FILE]
---load N: N competing busy processes during the measurement; --backend torch|cpp|auto.
+--load N: N competing busy processes during the measurement; --backend torch|cpp|triton|auto.
 Smoke run (small, not the figures): add --clouds 2 --points 1024 --repeat 1
 """
 from __future__ import annotations

@@ -12,7 +12,7 @@ precision, the fp32 memory probe of the k3 256->1024 layer, and spconv side by s
 importable). ``--json``: per layer, the figures of each precision under ``precision``.
 Run: python benchmarks/sparse_conv.py [--device cuda] [--precision fp32 bf16] [--threads 2]
      [--repeat 5] [--json FILE]
---load N: N competing busy processes during the measurement; --backend torch|cpp|auto.
+--load N: N competing busy processes during the measurement; --backend torch|cpp|triton|auto.
 Smoke run (small, not the figures): add --clouds 2 --points 1024 --repeat 1
 """
 from __future__ import annotations

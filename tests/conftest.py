@@ -1,6 +1,14 @@
+import os
+
 import numpy as np
 import pytest
 import torch
+
+# Without a GPU the Triton kernels are tested in Triton's interpreter (tests/test_triton.py). It
+# has to be chosen before triton is first imported: triton's own library functions (tl.max, ...)
+# are decorated at that import, compiled or interpreted.
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")
 
 
 @pytest.fixture

@@ -32,7 +32,7 @@ def test_environment_names_the_backend(monkeypatch):
     assert backends.backend_for(CPU, torch.float32).name == "torch"
     monkeypatch.setenv("MINKUNEXT_SPARSE_BACKEND", "triton-ish")
     with pytest.raises(ValueError, match="MINKUNEXT_SPARSE_BACKEND: unknown sparse backend "
-                                         "'triton-ish'; choose from auto, torch, cpp"):
+                                         "'triton-ish'; choose from auto, torch, cpp, triton"):
         backends.backend_for(CPU, torch.float32)
 
 

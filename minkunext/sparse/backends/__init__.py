@@ -1,11 +1,13 @@
 """Which implementation runs a sparse convolution: one choice per device and dtype.
 
 Backends: ``torch`` (plain PyTorch, the reference and the fallback, every device), ``cpp`` (a
-fused C++ kernel for the CPU, built on first use; needs a C++ compiler). ``auto`` picks
-``torch``: as measured (docs/performance.md, "Sparse backends side by side"), ``cpp`` is faster
-for the whole network while other processes compete for the cores and slower on an idle
-machine, so it is opt-in. Choose with the
-environment variable ``MINKUNEXT_SPARSE_BACKEND=torch|cpp|auto`` or ``set_backend`` /
+fused C++ kernel for the CPU, built on first use; needs a C++ compiler), ``triton`` (a fused
+Triton kernel for CUDA; needs the ``triton`` package). ``auto`` picks ``torch``: as measured
+(docs/performance.md, "Sparse backends side by side"), ``cpp`` is faster for the whole network
+while other processes compete for the cores and slower on an idle machine, so it is opt-in;
+``triton`` has not been timed on a GPU yet (``benchmarks/gpu.sh``), so it is opt-in too. Choose
+with the environment variable ``MINKUNEXT_SPARSE_BACKEND=torch|cpp|triton|auto`` or
+``set_backend`` /
 ``use_backend``; a named backend that cannot run a device / dtype falls back to ``torch`` (said
 once in the log). The choice is logged once per process and device / dtype."""
 from __future__ import annotations
@@ -19,13 +21,15 @@ import torch
 
 from .cpp import CppBackend
 from .torch_backend import TorchBackend
+from .triton_backend import TritonBackend
 
 log = logging.getLogger("minkunext.sparse")
 
-BACKENDS = ("auto", "torch", "cpp")
+BACKENDS = ("auto", "torch", "cpp", "triton")
 _TORCH = TorchBackend()
 _CPP = CppBackend(_TORCH)
-_BY_NAME = {"torch": _TORCH, "cpp": _CPP}
+_TRITON = TritonBackend(_TORCH)
+_BY_NAME = {"torch": _TORCH, "cpp": _CPP, "triton": _TRITON}
 _override: Optional[str] = None
 _chosen: Dict[Tuple[str, str, torch.dtype], object] = {}
 
@@ -105,7 +109,8 @@ def used() -> Dict[str, str]:
 
 
 def available() -> List[str]:
-    """Backends that can run here (``cpp`` after building it once)."""
+    """Backends that can run here (``cpp`` after building it once; ``triton`` with CUDA or its
+    interpreter)."""
     return [n for n, b in _BY_NAME.items() if n == "torch" or b.available()]
 
 

@@ -21,6 +21,7 @@ import torch
 
 from ..kernel_map import KernelMap
 from . import limits
+from .tables import neighbour_tables
 
 log = logging.getLogger("minkunext.sparse")
 
@@ -90,24 +91,6 @@ def failure() -> Optional[str]:
     return _failed
 
 
-def _tables(kmap: KernelMap):
-    """(neighbour table [N_out, K] int32, transposed table [N_in, K], identity flags, offset
-    bounds), built once per kernel map."""
-    def build():
-        k = len(kmap.counts)
-        pos, rows, _ = kmap.dense_pairs(0)
-        out_t = torch.full((kmap.num_out * k,), -1, dtype=torch.int32)
-        out_t[pos] = rows.to(torch.int32)
-        kidx, orow = pos % k, pos // k
-        in_t = torch.full((kmap.num_in * k,), -1, dtype=torch.int32)
-        in_t[rows * k + kidx] = orow.to(torch.int32)
-        ident = torch.tensor(kmap.identity, dtype=torch.bool)
-        bounds = torch.zeros(k + 1, dtype=torch.int64)
-        bounds[1:] = torch.cumsum(torch.tensor(kmap.counts, dtype=torch.int64), 0)
-        return out_t.view(kmap.num_out, k), in_t.view(kmap.num_in, k), ident, bounds
-    return kmap.derived("cpp-tables", build)
-
-
 def _block(cin: int) -> int:
     return 128 if cin <= 64 else 256
 
@@ -146,7 +129,7 @@ class CppBackend:
                 bias: Optional[torch.Tensor]) -> torch.Tensor:
         if not _fused(weight, kmap):
             return self.fallback.forward(feats, weight, kmap, bias)
-        out_t, _, ident, _ = _tables(kmap)
+        out_t, _, ident, _ = neighbour_tables(kmap)
         b = torch.empty(0) if bias is None else bias.reshape(-1).float().contiguous()
         return _module.gather_gemm(out_t, ident, feats.contiguous(), weight.float().contiguous(),
                                    b, _block(weight.shape[1]), _TILE)
@@ -157,7 +140,7 @@ class CppBackend:
         if not _fused(weight, kmap):
             return self.fallback.backward(grad_out, feats, weight, kmap, need_x, need_w,
                                           weight_dtype)
-        _, in_t, ident, bounds = _tables(kmap)
+        _, in_t, ident, bounds = neighbour_tables(kmap)
         grad_x = grad_w = None
         if need_x:
             wt = weight.float().transpose(1, 2).contiguous()

@@ -1,0 +1,158 @@
+"""Learning curve on a synthetic town: AR@1 / AR@1% with 95 % intervals after each of a list of
+epoch budgets, one training run per model continued from budget to budget, evaluated on the
+town's (or the protocol's) test runs. Training never validates on the test runs (val_every=0).
+
+The learning-rate schedule is the config's and does not change between budgets (a resumed run
+keeps its milestones): give ``--set milestones=[N]`` beyond the last budget for a constant rate.
+Every point is written as soon as it is evaluated; stop any time (Ctrl-C) and run the same
+command again to go on (trained epochs and evaluated points are kept).
+
+Run: python benchmarks/learning_curve.py --town BENCH [--preset bench] [--protocol same-sensor]
+     [--models MinkUNeXt MinkLoc3Dv2] [--epochs 2 6 12 24] [--config demo] [--set k=v ...]
+     [--set-minkloc3dv2 k=v ...] [--name NAME]
+     -> TOWN/NAME (default curve[-PROTOCOL])/results.{md,json}, curve.png, one training
+        folder per model
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import gemm_rate, machine_line  # noqa: E402
+from compare import LEARNED  # noqa: E402
+
+
+def _label(model: str, epochs: int) -> str:
+    return f"{model}, {epochs} epochs"
+
+
+def _plot(points, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for model in dict.fromkeys(p["model"] for p in points):
+        mine = sorted((p for p in points if p["model"] == model), key=lambda p: p["epochs"])
+        x = [p["epochs"] for p in mine]
+        ax.plot(x, [p["ar@1"] for p in mine], marker="o", label=model)
+        ax.fill_between(x, [p["ar@1_ci"][0] for p in mine], [p["ar@1_ci"][1] for p in mine],
+                        alpha=0.2)
+    ax.set_xlabel("training epochs")
+    ax.set_ylabel("AR@1 (%)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--town", required=True, help="town folder (generated with --preset if missing)")
+    ap.add_argument("--preset", default="bench")
+    ap.add_argument("--seed", type=int, default=0, help="town seed (when generated)")
+    ap.add_argument("--protocol", help="sensor protocol (same-sensor, cross-sensor, ...)")
+    ap.add_argument("--models", nargs="+", default=list(LEARNED), choices=list(LEARNED))
+    ap.add_argument("--epochs", nargs="+", type=int, default=[2, 6, 12, 24])
+    ap.add_argument("--config", default="demo", help="training preset or YAML (every model)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--set-minkloc3dv2", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--name", help="output folder under the town")
+    args = ap.parse_args()
+    if any(e < 1 for e in args.epochs):
+        ap.error("--epochs: every budget must be >= 1")
+
+    from minkunext.data.pnv.areas import find_area
+    from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
+    from minkunext.demo import town_or_reuse
+    from minkunext.evaluation.benchmark import evaluate_area
+    from minkunext.evaluation.difficulty import difficulty_report
+    from minkunext.evaluation.report import write_methods
+    from minkunext.models import load_pretrained
+    from minkunext.runtime import tune_cpu_allocator
+    from minkunext.training.config import config_to_dict, load_config
+    from minkunext.training.trainer import Trainer
+
+    tune_cpu_allocator()
+    print(machine_line())
+    print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
+    town = Path(args.town)
+    area = find_area(town) if (town / "synth" / "area.json").is_file() else None
+    area = area or town_or_reuse(town, args.preset, args.seed)
+    if args.protocol:
+        ts, area = sensor_protocol(town, area, args.protocol)
+    else:
+        ts = area_training_tuples(town, area)
+    out = town / (args.name or ("curve" + (f"-{args.protocol}" if args.protocol else "")))
+    out.mkdir(parents=True, exist_ok=True)
+    state_file = out / "points.json"
+    points = json.loads(state_file.read_text()) if state_file.is_file() else []
+    methods = json.loads((out / "results.json").read_text())["methods"] \
+        if (out / "results.json").is_file() else {}
+    print(f"{len(ts)} training submaps, evaluated on {area.name}; budgets {args.epochs} epochs")
+    base_sets = ["val_every=0", "time_budget_s=null"] + list(args.set)
+    for budget in sorted(set(args.epochs)):  # every model at a budget before the next budget
+        for name in args.models:
+            if any(p["model"] == name and p["epochs"] == budget for p in points):
+                continue
+            model_name, options, _ = LEARNED[name]
+            sets = base_sets + (list(args.set_minkloc3dv2) if options is not None else [])
+            cfg0 = load_config(args.config, sets)
+            cfg = dataclasses.replace(cfg0, model=model_name, epochs=budget,
+                                      model_options=cfg0.model_options if options is None
+                                      else options)
+            run_dir = out / f"train-{name}"
+            resume = (run_dir / "last.pth").is_file()
+            t0 = time.perf_counter()
+            summary = Trainer(cfg, ts, town, run_dir, val_areas=[]).fit(resume=resume)
+            if summary["status"] != "completed":
+                print(f"{name}: training {summary['status']} at epoch {summary['epochs']}; run "
+                      "again to continue")
+                return
+            model = load_pretrained(run_dir / "model.pth")
+            r = evaluate_area(model, town, area, batch_size=16, progress=False)
+            label = _label(name, budget)
+            methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
+            files = write_methods(methods, out, area.name, extra={
+                "training_submaps": len(ts), "config": config_to_dict(cfg),
+                "machine": machine_line()})
+            got = json.loads(files["json"].read_text())["methods"][label]
+            points.append({"model": name, "epochs": budget, "training_s": summary["elapsed_s"],
+                           "this_call_s": time.perf_counter() - t0, "ar@1": got["ar@1"],
+                           "ar@1_ci": got["ar@1_ci"], "ar@1%": got["ar@1%"],
+                           "ar@1%_ci": got["ar@1%_ci"]})
+            state_file.write_text(json.dumps(points, indent=1))
+            _plot(points, out / "curve.png")
+            print(f"{label}: AR@1 {got['ar@1']:.1f} [{got['ar@1_ci'][0]:.1f}, "
+                  f"{got['ar@1_ci'][1]:.1f}], AR@1% {got['ar@1%']:.1f}, trained "
+                  f"{summary['elapsed_s'] / 60:.1f} min", flush=True)
+    if "occupancy grid (training-free)" not in methods:
+        diff = difficulty_report(town, area)
+        methods["occupancy grid (training-free)"] = {
+            "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
+            "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
+        write_methods(methods, out, area.name, extra={"training_submaps": len(ts),
+                                                      "machine": machine_line()})
+    res = json.loads((out / "results.json").read_text())
+    print("\n| model | epochs | training min | AR@1 | AR@1% |\n| --- | --- | --- | --- | --- |")
+    for p in sorted(points, key=lambda p: (p["model"], p["epochs"])):
+        print(f"| {p['model']} | {p['epochs']} | {p['training_s'] / 60:.1f} | {p['ar@1']:.1f} "
+              f"[{p['ar@1_ci'][0]:.1f}, {p['ar@1_ci'][1]:.1f}] | {p['ar@1%']:.1f} |")
+    for p in res.get("paired", []):
+        a, b = p["a"].split(", "), p["b"].split(", ")
+        if a[-1] == b[-1] and a[0] != b[0]:  # two models at the same budget
+            lo, hi = p["ar@1_ci"]
+            print(f"{p['a']} - {p['b']}: AR@1 {p['ar@1']:+.1f} [{lo:+.1f}, {hi:+.1f}]")
+    print(f"wrote {out / 'results.md'}, {out / 'curve.png'}")
+
+
+if __name__ == "__main__":
+    torch.manual_seed(0)
+    main()
