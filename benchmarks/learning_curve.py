@@ -69,6 +69,7 @@ def main() -> None:
     if any(e < 1 for e in args.epochs):
         ap.error("--epochs: every budget must be >= 1")
 
+    from minkunext.atomic import atomic_write_bytes
     from minkunext.data.pnv.areas import find_area
     from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
     from minkunext.demo import town_or_reuse
@@ -128,7 +129,7 @@ def main() -> None:
                            "this_call_s": time.perf_counter() - t0, "ar@1": got["ar@1"],
                            "ar@1_ci": got["ar@1_ci"], "ar@1%": got["ar@1%"],
                            "ar@1%_ci": got["ar@1%_ci"]})
-            state_file.write_text(json.dumps(points, indent=1))
+            atomic_write_bytes(state_file, json.dumps(points, indent=1).encode())
             _plot(points, out / "curve.png")
             print(f"{label}: AR@1 {got['ar@1']:.1f} [{got['ar@1_ci'][0]:.1f}, "
                   f"{got['ar@1_ci'][1]:.1f}], AR@1% {got['ar@1%']:.1f}, trained "

@@ -23,6 +23,14 @@ from conftest import random_cells
 
 pytestmark = pytest.mark.usefixtures("conv_path")  # both conv implementations
 
+
+def _network_level(conv_path: str) -> None:
+    """Whole-network tests run on the default path and the cpp backend; the dense layouts and the
+    summed forward in tiny blocks are covered layer by layer above (at network size they cost
+    minutes and test nothing more)."""
+    if conv_path in ("dense", "dense-blocks", "summed"):
+        pytest.skip(f"network-level test: the {conv_path} path is covered by the layer tests")
+
 TOL = 2e-2
 BF16 = torch.bfloat16
 # name -> (module class, kernel, stride, input tensor stride, transposed target)
@@ -241,13 +249,14 @@ def _descriptors_and_grads(model, clouds, enabled):
     return d.detach(), {n: p.grad for n, p in model.named_parameters()}
 
 
-def test_minkunext_forward_backward_under_autocast():
+def test_minkunext_forward_backward_under_autocast(conv_path):
     """Training mode: descriptors at cosine >= 0.99 to fp32, a finite fp32 gradient for every
     parameter. Eval mode (BN as a fixed affine map): all gradients together at cosine >= 0.95 to
     fp32 (measured 0.98-0.997 over seeds, as for the whole net cast to bf16; the lower layers'
     gradients of this narrow untrained net are that sensitive to any rounding, and in training
     mode with 3 clouds' batch statistics a 0.4 % perturbation of the fp32 weights moves them as
     much as bf16 does)."""
+    _network_level(conv_path)
     model = _narrow_model().train()
     clouds = street_batch(3, 1024, seed=3)
     d32, _ = _descriptors_and_grads(model, clouds, False)
@@ -281,7 +290,8 @@ def test_minkunext_under_cuda_autocast(dtype):
         assert p.grad is not None and bool(torch.isfinite(p.grad).all()), name
 
 
-def test_minkunext_inference_under_autocast():
+def test_minkunext_inference_under_autocast(conv_path):
+    _network_level(conv_path)
     model = _narrow_model().eval()
     clouds = street_batch(2, 1024, seed=4)
     with torch.inference_mode():
@@ -330,7 +340,8 @@ def test_fp32_model_outside_autocast_is_fp32():
     assert np.allclose(d64.detach().numpy(), d.numpy(), rtol=1e-4, atol=1e-6)
 
 
-def test_embed_clouds_precision_bf16_tracks_fp32(monkeypatch):
+def test_embed_clouds_precision_bf16_tracks_fp32(monkeypatch, conv_path):
+    _network_level(conv_path)
     import minkunext.embedding as emb
     from minkunext.data.toy import street_batch
     from minkunext.models import create_model

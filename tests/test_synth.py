@@ -72,7 +72,7 @@ def test_overlap_score_identity(rng):
 
 @pytest.mark.slow
 def test_demo_preset_is_hard_but_learnable(tmp_path):
-    stats = generate_town(tmp_path, "demo", progress=False)
+    stats = generate_town(tmp_path, "demo", progress=False, runs=3)  # its town, 3 of 5 runs
     area = stats["area"]
     rep = difficulty_report(tmp_path, area)
     assert rep["occupancy_ar@1"] < 80.0  # a trivial descriptor is far from solving it

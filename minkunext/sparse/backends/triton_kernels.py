@@ -55,7 +55,7 @@ def _build():
                                 mask=has[:, None] & c_ok[None, :], other=0.0)
                     b = tl.load(w + k * stride_wk + cs[:, None] * stride_wc + cols[None, :],
                                 mask=c_ok[:, None] & col_ok[None, :], other=0.0)
-                    acc += tl.dot(a, b, input_precision=PRECISION)
+                    acc = tl.dot(a, b, acc, input_precision=PRECISION)
         if HAS_BIAS:
             acc += tl.load(bias + cols, mask=col_ok, other=0.0).to(tl.float32)[None, :]
         tl.store(out + rows64[:, None] * stride_o + cols[None, :],
@@ -89,7 +89,7 @@ def _build():
                         mask=ci_ok[:, None] & p_ok[None, :], other=0.0)
             b = tl.load(g + o_rows[:, None] * stride_g + co[None, :],
                         mask=p_ok[:, None] & co_ok[None, :], other=0.0)
-            acc += tl.dot(a, b, input_precision=PRECISION)
+            acc = tl.dot(a, b, acc, input_precision=PRECISION)
         dst = partial + ((split * n_k + k) * cin + ci.to(tl.int64))[:, None] * cout + co[None, :]
         tl.store(dst, acc, mask=ci_ok[:, None] & co_ok[None, :])
 
