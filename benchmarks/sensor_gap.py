@@ -56,12 +56,14 @@ def cross_sensor_recall(town: Path, area, db_sensor: str, q_sensor: str) -> floa
     """AR@1 of the coarse occupancy descriptor: database runs of one sensor, queries of another
     (every test run of each sensor; PointNetVLAD protocol otherwise)."""
     from minkunext.data.pnv import build_evaluation_sets, read_submap
+    from minkunext.data.pnv.layout import list_runs
     from minkunext.data.pnv.sensors import run_sensors
     from minkunext.evaluation.difficulty import occupancy_descriptor
     from minkunext.evaluation.recall import evaluate_descriptors
     from dataclasses import replace
     sensors = run_sensors(area)
-    runs = [r for r in area.test_runs if sensors.get(r) in (db_sensor, q_sensor)]
+    runs = [r for r in list_runs(town, area, area.test_runs)
+            if sensors.get(r) in (db_sensor, q_sensor)]
     sub = replace(area, test_runs=tuple(runs))
     db, q = build_evaluation_sets(town, sub)
     desc = {}
@@ -73,15 +75,13 @@ def cross_sensor_recall(town: Path, area, db_sensor: str, q_sensor: str) -> floa
         return desc[p]
     dd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in db]
     qd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in q]
-    # keep only (query run, database run) pairs of the two sensors asked for
+    # keep only (query run, database run) pairs of the two sensors asked for: the true
+    # neighbours of every other pair are dropped, so the protocol skips those pairs
     for j, run in enumerate(runs):
-        if sensors[run] != q_sensor:
-            q[j] = {}
-            qd[j] = qd[j][:0]
-    for i, run in enumerate(runs):
-        if sensors[run] != db_sensor:
-            db[i] = {}
-            dd[i] = dd[i][:0]
+        for entry in q[j].values():
+            for i in [key for key in entry if isinstance(key, int)]:
+                if sensors[run] != q_sensor or sensors[runs[i]] != db_sensor:
+                    entry[i] = []
     res = evaluate_descriptors(db, q, dd, qd)
     return float(res["ar@1"])
 
@@ -130,6 +130,9 @@ def main() -> None:
     sep = separability(occ[sensors[0]], occ[sensors[1]])
     print(f"\nsensor told from the coarse occupancy descriptor (nearest class mean, held-out "
           f"half): {sep * 100:.1f} % correct (50 %: indistinguishable)")
+    z = [np.array(stats[s]["std_z"])[:, None] for s in sensors]
+    sep_z = separability(*z)
+    print(f"sensor told from the height spread (std_z) alone: {sep_z * 100:.1f} % correct")
     recall = {}
     for a in sensors:
         for b in sensors:
@@ -138,7 +141,8 @@ def main() -> None:
                   f"{recall[f'db {a} / queries {b}']:.1f} %")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine_line(), "stats": stats,
-                                               "separability": sep, "occupancy_ar@1": recall},
+                                               "separability": sep, "separability_std_z": sep_z,
+                                               "occupancy_ar@1": recall},
                                               indent=1))
 
 
