@@ -130,3 +130,19 @@ def apply_backend(args) -> str:
     if getattr(args, "backend", None):
         set_backend(args.backend)
     return f"sparse backend {describe(torch.device(getattr(args, 'device', 'cpu')), torch.float32)}"
+
+
+def open_town(town, preset: str, seed: int):
+    """Tune the allocator, print the machine and its GEMM rate, and return (town folder, area):
+    the town's own area, or a town of ``preset`` / ``seed`` generated there when missing."""
+    from pathlib import Path
+
+    from minkunext.data.pnv.areas import find_area
+    from minkunext.demo import town_or_reuse
+    from minkunext.runtime import tune_cpu_allocator
+    tune_cpu_allocator()
+    print(machine_line())
+    print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
+    town = Path(town)
+    area = find_area(town) if (town / "synth" / "area.json").is_file() else None
+    return town, area or town_or_reuse(town, preset, seed)

@@ -21,7 +21,7 @@ import sys
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import gemm_rate, machine_line, timeit  # noqa: E402
+from _common import open_town, timeit  # noqa: E402
 
 LEARNED = {  # name -> (registry model, model_options, training folder under the town)
     "MinkUNeXt": ("minkunext", None, "train"),  # None: the config's own options
@@ -51,25 +51,16 @@ def main() -> None:
                     "(same-sensor, cross-sensor, ...: minkunext.data.pnv.sensors)")
     args = ap.parse_args()
 
-    from pathlib import Path
-
     from minkunext.data.pnv import read_submap
-    from minkunext.data.pnv.areas import find_area
     from minkunext.data.pnv.tuples import sensor_protocol
     from minkunext.data.pnv.tuples import area_training_tuples
-    from minkunext.demo import town_or_reuse, train_or_reuse
+    from minkunext.demo import train_or_reuse
     from minkunext.evaluation.benchmark import evaluate_area
     from minkunext.evaluation.difficulty import difficulty_report
     from minkunext.evaluation.report import write_methods
     from minkunext.models import create_model, load_pretrained
-    from minkunext.runtime import tune_cpu_allocator
     from minkunext.training.config import config_to_dict, load_config
-    tune_cpu_allocator()
-    print(machine_line())
-    print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
-    town = Path(args.town)
-    area = find_area(town) if (town / "synth" / "area.json").is_file() else None
-    area = area or town_or_reuse(town, args.preset, args.seed)
+    town, area = open_town(args.town, args.preset, args.seed)
     suffix = ""
     if args.protocol:
         ts, area = sensor_protocol(town, area, args.protocol)

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import gemm_rate, machine_line  # noqa: E402
+from _common import machine_line, open_town  # noqa: E402
 from compare import LEARNED  # noqa: E402
 
 
@@ -70,23 +70,15 @@ def main() -> None:
         ap.error("--epochs: every budget must be >= 1")
 
     from minkunext.atomic import atomic_write_bytes
-    from minkunext.data.pnv.areas import find_area
     from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
-    from minkunext.demo import town_or_reuse
     from minkunext.evaluation.benchmark import evaluate_area
     from minkunext.evaluation.difficulty import difficulty_report
     from minkunext.evaluation.report import write_methods
     from minkunext.models import load_pretrained
-    from minkunext.runtime import tune_cpu_allocator
     from minkunext.training.config import config_to_dict, load_config
     from minkunext.training.trainer import Trainer
 
-    tune_cpu_allocator()
-    print(machine_line())
-    print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
-    town = Path(args.town)
-    area = find_area(town) if (town / "synth" / "area.json").is_file() else None
-    area = area or town_or_reuse(town, args.preset, args.seed)
+    town, area = open_town(args.town, args.preset, args.seed)
     if args.protocol:
         ts, area = sensor_protocol(town, area, args.protocol)
     else:

@@ -30,6 +30,26 @@ def random_cells(rng, sizes, extent=6, stride=1, dtype=torch.float64, channels=3
     return SparseTensor(coords, feats, stride=stride, batch_size=len(sizes))
 
 
+def network_pass(backend: str, clouds: int = 3, points: int = 1024, voxel: float = 0.02,
+                 descriptor_dim: int = 32):
+    """Descriptors and all parameter gradients (one flat vector) of a small MinkUNeXt on
+    ``backend``, same seed, same clouds, same output weighting every call."""
+    from minkunext.data.toy import street_batch
+    from minkunext.models import create_model
+    from minkunext.sparse import backends, collate
+    torch.manual_seed(0)
+    model = create_model("minkunext", planes=(8, 8, 16, 16, 16, 16, 8, 8), init_dim=8,
+                         descriptor_dim=descriptor_dim).train()
+    x = collate(street_batch(clouds, points, seed=5), voxel)
+    with backends.use_backend(backend):
+        y = model(x)
+        (y * torch.randn(y.shape, generator=torch.Generator().manual_seed(1))).sum().backward()
+        ran = backends.used()[f"cpu {str(x.feats.dtype).replace('torch.', '')}"]
+    assert ran == backend, f"asked for {backend}, ran {ran}"
+    grads = torch.cat([p.grad.reshape(-1) for p in model.parameters() if p.grad is not None])
+    return y.detach(), grads
+
+
 def pytest_collection_modifyitems(config, items):
     if torch.cuda.is_available():
         return

@@ -15,6 +15,8 @@ from minkunext.models import create_model
 from minkunext.sparse import backends, collate
 from minkunext.sparse.backends import cpp
 
+from conftest import network_pass
+
 CPU = torch.device("cpu")
 needs_cpp = pytest.mark.skipif(not backends._CPP.available(),
                                reason=f"cpp backend unavailable: {cpp.failure()}")
@@ -108,22 +110,10 @@ def test_build_name_follows_torch_version_and_cpu(monkeypatch):
     assert str(cpp.cache_dir()) == "/somewhere/cpp"
 
 
-def _network_pass(backend: str):
-    torch.manual_seed(0)
-    model = create_model("minkunext", planes=(8, 8, 16, 16, 16, 16, 8, 8), init_dim=8,
-                         descriptor_dim=32).train()
-    x = collate(street_batch(3, 1024, seed=5), 0.02)
-    with backends.use_backend(backend):
-        y = model(x)
-        (y * torch.randn(y.shape, generator=torch.Generator().manual_seed(1))).sum().backward()
-    grads = torch.cat([p.grad.reshape(-1) for p in model.parameters() if p.grad is not None])
-    return y.detach(), grads
-
-
 @needs_cpp
 def test_network_descriptors_and_gradients_equal_torch_fp32():
-    y_t, g_t = _network_pass("torch")
-    y_c, g_c = _network_pass("cpp")
+    y_t, g_t = network_pass("torch")
+    y_c, g_c = network_pass("cpp")
     assert float((y_c - y_t).abs().max()) <= 1e-5
     assert float((g_c - g_t).abs().max() / g_t.abs().max()) <= 1e-4
 

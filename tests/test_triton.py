@@ -13,6 +13,8 @@ from minkunext.models import create_model
 from minkunext.sparse import Conv3d, ConvTranspose3d, SparseTensor, backends, collate
 from minkunext.sparse.backends import triton_backend
 
+from conftest import network_pass
+
 pytestmark = pytest.mark.skipif(not triton_backend._triton_importable(),
                                 reason=f"triton not importable: {triton_backend.failure()}")
 CPU = torch.device("cpu")
@@ -106,19 +108,8 @@ def test_rows_beyond_one_program_and_empty_offsets(interpreter, monkeypatch):
 
 
 def test_network_descriptors_and_gradients_equal_torch(interpreter):
-    def run(backend):
-        torch.manual_seed(0)
-        model = create_model("minkunext", planes=(8, 8, 16, 16, 16, 16, 8, 8), init_dim=8,
-                             descriptor_dim=16).train()
-        x = collate(street_batch(1, 96, seed=5), 0.05)
-        with backends.use_backend(backend):
-            y = model(x)
-            (y * torch.randn(y.shape, generator=torch.Generator().manual_seed(1))).sum().backward()
-            assert backends.used()["cpu float32"] == backend
-        return y.detach(), torch.cat([p.grad.reshape(-1) for p in model.parameters()
-                                      if p.grad is not None])
-    y_t, g_t = run("torch")
-    y_r, g_r = run("triton")
+    y_t, g_t = network_pass("torch", 1, 96, 0.05, 16)
+    y_r, g_r = network_pass("triton", 1, 96, 0.05, 16)
     assert float((y_r - y_t).abs().max()) <= 1e-5
     assert _rel(g_r, g_t) <= 1e-4
 
