@@ -91,16 +91,22 @@ def main() -> None:
         if (out / "results.json").is_file() else {}
     print(f"{len(ts)} training submaps, evaluated on {area.name}; budgets {args.epochs} epochs")
     base_sets = ["val_every=0", "time_budget_s=null"] + list(args.set)
-    for budget in sorted(set(args.epochs)):  # every model at a budget before the next budget
+    configs = {}  # each model's config (a budget changes only its epochs)
+    for name in args.models:
+        model_name, options, _ = LEARNED[name]
+        own = load_config(args.config, base_sets + (list(args.set_minkloc3dv2)
+                                                    if options is not None else []))
+        configs[name] = dataclasses.replace(own, model=model_name, model_options=(
+            own.model_options if options is None else options))
+    budgets = sorted(set(args.epochs))
+    extra = {"training_submaps": len(ts), "machine": machine_line(), "budgets": budgets,
+             "configs": {n: config_to_dict(dataclasses.replace(c, epochs=budgets[-1]))
+                         for n, c in configs.items()}}
+    for budget in budgets:  # every model at a budget before the next budget
         for name in args.models:
             if any(p["model"] == name and p["epochs"] == budget for p in points):
                 continue
-            model_name, options, _ = LEARNED[name]
-            sets = base_sets + (list(args.set_minkloc3dv2) if options is not None else [])
-            cfg0 = load_config(args.config, sets)
-            cfg = dataclasses.replace(cfg0, model=model_name, epochs=budget,
-                                      model_options=cfg0.model_options if options is None
-                                      else options)
+            cfg = dataclasses.replace(configs[name], epochs=budget)
             run_dir = out / f"train-{name}"
             resume = (run_dir / "last.pth").is_file()
             t0 = time.perf_counter()
@@ -113,9 +119,7 @@ def main() -> None:
             r = evaluate_area(model, town, area, batch_size=16, progress=False)
             label = _label(name, budget)
             methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
-            files = write_methods(methods, out, area.name, extra={
-                "training_submaps": len(ts), "config": config_to_dict(cfg),
-                "machine": machine_line()})
+            files = write_methods(methods, out, area.name, extra=extra)
             got = json.loads(files["json"].read_text())["methods"][label]
             points.append({"model": name, "epochs": budget, "training_s": summary["elapsed_s"],
                            "this_call_s": time.perf_counter() - t0, "ar@1": got["ar@1"],
@@ -131,8 +135,7 @@ def main() -> None:
         methods["occupancy grid (training-free)"] = {
             "ar@1": diff["occupancy_ar@1"], "ar@1%": diff["occupancy_ar@1%"],
             "recall_at_n": diff["occupancy_recall_at_n"], "hits": diff["occupancy_hits"]}
-        write_methods(methods, out, area.name, extra={"training_submaps": len(ts),
-                                                      "machine": machine_line()})
+        write_methods(methods, out, area.name, extra=extra)
     res = json.loads((out / "results.json").read_text())
     print("\n| model | epochs | training min | AR@1 | AR@1% |\n| --- | --- | --- | --- | --- |")
     for p in sorted(points, key=lambda p: (p["model"], p["epochs"])):

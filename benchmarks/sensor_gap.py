@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -26,17 +26,16 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import machine_line  # noqa: E402
 
 
-def submap_stats(cloud: np.ndarray, cell: float) -> Dict[str, float]:
-    """Shape and density figures of one normalised submap."""
-    from minkunext.evaluation.difficulty import occupancy_descriptor
+def submap_stats(cloud: np.ndarray, cell: float, occupancy: np.ndarray) -> Dict[str, float]:
+    """Shape and density figures of one normalised submap (``occupancy``: its coarse occupancy
+    descriptor)."""
     z = cloud[:, 2]
     d, _ = cKDTree(cloud).query(cloud, k=2)
     cells = np.unique(np.floor(cloud / cell).astype(np.int64), axis=0)
-    occ = occupancy_descriptor(cloud)
     return {"std_x": float(cloud[:, 0].std()), "std_y": float(cloud[:, 1].std()),
             "std_z": float(z.std()), "ground_share": float((z < z.min() + 0.1).mean()),
             "nn_distance": float(d[:, 1].mean()), "occupied_cells": float(len(cells)),
-            "coarse_cells_used": float((occ > 0).sum())}
+            "coarse_cells_used": float((occupancy > 0).sum())}
 
 
 def separability(a: np.ndarray, b: np.ndarray, seed: int = 0) -> float:
@@ -52,21 +51,22 @@ def separability(a: np.ndarray, b: np.ndarray, seed: int = 0) -> float:
     return float((says_a(va).sum() + (~says_a(vb)).sum()) / (len(va) + len(vb)))
 
 
-def cross_sensor_recall(town: Path, area, db_sensor: str, q_sensor: str) -> float:
-    """AR@1 of the coarse occupancy descriptor: database runs of one sensor, queries of another
-    (every test run of each sensor; PointNetVLAD protocol otherwise)."""
+def occupancy_recall_by_sensor(town: Path, area) -> Dict[Tuple[str, str], float]:
+    """AR@1 of the coarse occupancy descriptor for every (database sensor, query sensor): the
+    evaluation sets of every test run are built and described once; for each pair of sensors
+    the true neighbours of the other pairs of runs are dropped, so the protocol skips them."""
+    from dataclasses import replace
+
     from minkunext.data.pnv import build_evaluation_sets, read_submap
     from minkunext.data.pnv.layout import list_runs
     from minkunext.data.pnv.sensors import run_sensors
     from minkunext.evaluation.difficulty import occupancy_descriptor
     from minkunext.evaluation.recall import evaluate_descriptors
-    from dataclasses import replace
-    sensors = run_sensors(area)
-    runs = [r for r in list_runs(town, area, area.test_runs)
-            if sensors.get(r) in (db_sensor, q_sensor)]
-    sub = replace(area, test_runs=tuple(runs))
-    db, q = build_evaluation_sets(town, sub)
-    desc = {}
+    sensor_of = run_sensors(area)
+    runs = list_runs(town, area, area.test_runs)
+    sensors = [sensor_of.get(r) for r in runs]
+    db, q = build_evaluation_sets(town, replace(area, test_runs=tuple(runs)))
+    desc: Dict[str, np.ndarray] = {}
 
     def d(entry):
         p = entry["query"]
@@ -75,15 +75,15 @@ def cross_sensor_recall(town: Path, area, db_sensor: str, q_sensor: str) -> floa
         return desc[p]
     dd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in db]
     qd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in q]
-    # keep only (query run, database run) pairs of the two sensors asked for: the true
-    # neighbours of every other pair are dropped, so the protocol skips those pairs
-    for j, run in enumerate(runs):
-        for entry in q[j].values():
-            for i in [key for key in entry if isinstance(key, int)]:
-                if sensors[run] != q_sensor or sensors[runs[i]] != db_sensor:
-                    entry[i] = []
-    res = evaluate_descriptors(db, q, dd, qd)
-    return float(res["ar@1"])
+    out = {}
+    for db_sensor in sorted({s for s in sensors if s}):
+        for q_sensor in sorted({s for s in sensors if s}):
+            kept = [{k: {key: (v if not isinstance(key, int) or (
+                         sensors[j] == q_sensor and sensors[key] == db_sensor) else [])
+                         for key, v in entry.items()} for k, entry in qs.items()}
+                    for j, qs in enumerate(q)]
+            out[(db_sensor, q_sensor)] = float(evaluate_descriptors(db, kept, dd, qd)["ar@1"])
+    return out
 
 
 def main() -> None:
@@ -113,8 +113,8 @@ def main() -> None:
         rows, descs = [], []
         for i in pick:
             cloud = read_submap(town / ts.paths[i], area.points_per_submap)
-            rows.append(submap_stats(cloud, args.cell))
             descs.append(occupancy_descriptor(cloud))
+            rows.append(submap_stats(cloud, args.cell, descs[-1]))
         stats[s] = {k: [r[k] for r in rows] for k in rows[0]}
         occ[s] = np.array(descs)
         print(f"{s}: {len(ts)} training submaps, {len(pick)} measured")
@@ -134,11 +134,9 @@ def main() -> None:
     sep_z = separability(*z)
     print(f"sensor told from the height spread (std_z) alone: {sep_z * 100:.1f} % correct")
     recall = {}
-    for a in sensors:
-        for b in sensors:
-            recall[f"db {a} / queries {b}"] = cross_sensor_recall(town, area, a, b)
-            print(f"occupancy grid AR@1, database {a}, queries {b}: "
-                  f"{recall[f'db {a} / queries {b}']:.1f} %")
+    for (a, b), ar1 in occupancy_recall_by_sensor(town, area).items():
+        recall[f"db {a} / queries {b}"] = ar1
+        print(f"occupancy grid AR@1, database {a}, queries {b}: {ar1:.1f} %")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine_line(), "stats": stats,
                                                "separability": sep, "separability_std_z": sep_z,

@@ -44,7 +44,7 @@ def network_pass(backend: str, clouds: int = 3, points: int = 1024, voxel: float
     with backends.use_backend(backend):
         y = model(x)
         (y * torch.randn(y.shape, generator=torch.Generator().manual_seed(1))).sum().backward()
-        ran = backends.used()[f"cpu {str(x.feats.dtype).replace('torch.', '')}"]
+        ran = backends.backend_for(x.feats.device, x.feats.dtype).name
     assert ran == backend, f"asked for {backend}, ran {ran}"
     grads = torch.cat([p.grad.reshape(-1) for p in model.parameters() if p.grad is not None])
     return y.detach(), grads

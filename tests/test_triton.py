@@ -57,9 +57,8 @@ def _down(cloud):
 
 def _up(cloud):
     torch.manual_seed(2)
-    x = Conv3d(1, 36, 2, stride=2)(type(cloud).from_set(cloud.cset, torch.ones(
-        cloud.feats.shape[0], 1)))
-    coarse = type(cloud).from_set(x.cset, torch.zeros(x.feats.shape[0], 36))
+    down = cloud.manager.downsample(cloud.cset, 2)
+    coarse = type(cloud).from_set(down, torch.zeros(len(down), 36))
     return ConvTranspose3d(36, 12, 2, stride=2), coarse, 36
 
 

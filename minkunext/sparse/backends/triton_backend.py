@@ -87,14 +87,12 @@ def weight_grad(kmap: KernelMap, x: torch.Tensor, g: torch.Tensor, n_k: int) -> 
     """dW[k] = x[in_idx_k]^T @ g[out_idx_k] over the pairs of each offset ([K, Cin, Cout] fp32)."""
     _, kernel = kernels()
     cin, cout = x.shape[1], g.shape[1]
-    most = max(kmap.counts) if kmap.counts else 0
+    most = max(kmap.counts, default=0)
     splits = max(1, min(-(-most // PAIRS_PER_SPLIT),
                         PARTIAL_ELEMENTS // max(n_k * cin * cout, 1)))
-    per_split = -(-most // splits) if most else 0
-    per_split = -(-per_split // PAIRS) * PAIRS
+    per_split = -(-most // splits)
+    per_split = -(-per_split // PAIRS) * PAIRS  # a multiple of the pairs of one step
     partial = torch.zeros(splits, n_k, cin, cout, dtype=torch.float32, device=x.device)
-    if most == 0:
-        return partial.sum(0)
     bm, bn = _pow2(cin, 16, 64), _pow2(cout, 16, 64)
     grid = (n_k, -(-cin // bm) * -(-cout // bn), splits)
     kernel[grid](kmap.in_idx, kmap.out_idx, _device_bounds(kmap, x.device), x, g, partial,
