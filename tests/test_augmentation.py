@@ -6,7 +6,7 @@ import pytest
 
 from minkunext.training.augmentation import (
     AugmentationConfig, augment_batch, augment_cloud, erase_block, erase_rectangle, flip, jitter,
-    make_rng, remove_random_points, rotate_z, rotation_z, translate)
+    height_slab, make_rng, remove_random_points, rotate_z, rotation_z, squash_z, translate)
 
 
 def cloud(n=4096, seed=1):
@@ -271,6 +271,65 @@ def test_disabled_is_identity_and_draws_nothing():
     assert all(np.array_equal(x, y) for x, y in zip(out, batch))
     np.testing.assert_array_equal(augment_cloud(batch[0], cfg, rng), batch[0])
     assert rng.bit_generator.state == before
+
+
+# ----------------------------------------------------------------------------- sensor imitation
+
+def test_height_slab_keeps_exactly_the_band_above_the_lowest_point():
+    p = cloud(4096)
+    rng, twin = np.random.default_rng(5), np.random.default_rng(5)
+    out = height_slab(p, rng, 1.0, (0.1, 0.3))
+    twin.random()
+    h = twin.uniform(0.1, 0.3)
+    want = p[p[:, 2] <= p[:, 2].min() + h]
+    np.testing.assert_array_equal(out, want)  # the band, in order, nothing else
+    assert 0.04 * len(p) < len(out) < 0.16 * len(p)  # a band of 0.1-0.3 of a height span of 2
+    # probability 0: the cloud unchanged; the lowest point is always kept
+    np.testing.assert_array_equal(height_slab(p, rng, 0.0), p)
+    assert len(height_slab(p, rng, 1.0, (1e-9, 1e-9))) >= 1
+
+
+def test_squash_z_scales_heights_about_the_lowest_point():
+    p = cloud(500)
+    rng, twin = np.random.default_rng(2), np.random.default_rng(2)
+    out = squash_z(p, rng, 1.0, (0.1, 0.2))
+    twin.random()
+    s = twin.uniform(0.1, 0.2)
+    np.testing.assert_array_equal(out[:, :2], p[:, :2])
+    z0 = p[:, 2].min()
+    np.testing.assert_allclose(out[:, 2], z0 + (p[:, 2] - z0) * s, rtol=0, atol=1e-6)
+    assert out[:, 2].std() == pytest.approx(p[:, 2].std() * s, rel=1e-4)
+    np.testing.assert_array_equal(squash_z(p, rng, 0.0), p)
+
+
+def test_sensor_imitation_runs_without_the_released_chain_and_off_draws_nothing():
+    p = cloud(2000)
+    cfg = AugmentationConfig(enabled=False, slab_p=1.0, slab_height=(0.2, 0.2))
+    out = augment_cloud(p, cfg, np.random.default_rng(0))
+    np.testing.assert_array_equal(out, p[p[:, 2] <= p[:, 2].min() + 0.2])
+    cfg = AugmentationConfig(enabled=False, squash_p=1.0, squash_scale=(0.5, 0.5))
+    assert augment_cloud(p, cfg, np.random.default_rng(0))[:, 2].std() == pytest.approx(
+        0.5 * p[:, 2].std(), rel=1e-4)
+    # off (the default): the released chain draws exactly what it drew before these steps existed
+    released = AugmentationConfig()
+    a = augment_cloud(p, released, np.random.default_rng(7))
+    rng = np.random.default_rng(7)
+    b = jitter(p, rng)
+    b = remove_random_points(b, rng)
+    b = translate(b, rng)
+    b = erase_block(b, rng)
+    np.testing.assert_array_equal(a, b)
+    # and the training data takes it with the released chain off (the demo recipe's setting)
+    from minkunext.training.data import prepare_clouds
+    cfg = AugmentationConfig(enabled=False, slab_p=1.0, slab_height=(0.2, 0.2))
+    assert cfg.active and not AugmentationConfig(enabled=False).active
+    got = prepare_clouds([p, p], [0, 1], [0, 1], cfg, seed=0, epoch=0, batch_no=0)
+    for c in got:
+        np.testing.assert_array_equal(c, p[p[:, 2] <= p[:, 2].min() + 0.2])
+    with pytest.raises(ValueError, match="slab_p"):
+        AugmentationConfig(slab_p=1.5)
+    with pytest.raises(ValueError, match="squash_scale"):
+        AugmentationConfig(squash_scale=(0.3, 0.1))
 
 
 # ----------------------------------------------------------------------------- bad input

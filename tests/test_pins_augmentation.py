@@ -18,6 +18,8 @@ RELEASED = {"enabled": True, "jitter_sigma": 0.001, "jitter_clip": 0.002, "remov
             "remove_max": 0.1, "translate_sigma": 0.01, "erase_p": 0.4,
             "erase_scale": (0.02, 0.33), "erase_ratio": (0.3, 3.3), "rotate_max_deg": 5.0,
             "flip_p": (0.25, 0.25, 0.0), "removal": "zero"}
+# not released (imitating a spinning sensor): off by default, so the recipe stays the released one
+OFF = {"slab_p": 0.0, "squash_p": 0.0}
 
 # the same values as each transform's own defaults
 FUNCTION_DEFAULTS = {
@@ -33,8 +35,9 @@ FUNCTION_DEFAULTS = {
 
 def test_default_config_is_the_released_recipe():
     cfg = AugmentationConfig()
-    assert set(AugmentationConfig.field_names()) == set(RELEASED)
-    for name, value in RELEASED.items():
+    extra = {"slab_height", "squash_scale"}  # ranges of the steps that are off
+    assert set(AugmentationConfig.field_names()) == set(RELEASED) | set(OFF) | extra
+    for name, value in {**RELEASED, **OFF}.items():
         assert getattr(cfg, name) == value, name
     assert TrainConfig().augmentation == AugmentationConfig()
     for preset in ("baseline", "refined"):

@@ -2,6 +2,7 @@
 the run in its model."""
 import json
 import warnings
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -80,6 +81,34 @@ def test_resume_config_is_the_runs_own(toy, tmp_path):
         resume_config(tmp_path, "tiny")
     with pytest.raises(FileNotFoundError, match="holds no run to resume"):
         resume_config(tmp_path / "elsewhere")
+
+
+def test_a_resumed_run_may_move_milestones_it_has_not_reached(toy, full, tmp_path):
+    """Two epochs at milestones (1,), resumed to four with a milestone added at 3: the same
+    run as one scheduled (1, 3) from the start; changing a milestone already passed is refused
+    (after two epochs the third epoch's rate is set: milestone 2 is in the past)."""
+    import torch
+    from minkunext.training.trainer import TrainingError
+    root, _, ts = toy
+    out = tmp_path / "run"
+    import shutil
+    shutil.copytree(Path(full["last"]).parent, out)
+    with pytest.raises(TrainingError, match=r"changes the learning rate of the 2 epoch\(s\) "
+                       r"already trained \(their milestones \[1\], given \[2\]\)"):
+        Trainer(_cfg(epochs=3, milestones=(2,)), ts, root, out, progress=False).fit(resume=True)
+    assert resume_config(out, overrides=["epochs=4", "milestones=[1, 3]"]).milestones == (1, 3)
+    cfg = resume_config(out, overrides=["epochs=4", "milestones=[1, 3]"])
+    again = Trainer(cfg, ts, root, out, progress=False).fit(resume=True)
+    fresh = Trainer(_cfg(epochs=4, milestones=(1, 3)), ts, root, tmp_path / "fresh",
+                    progress=False).fit()
+    lrs = [h["lr"] for h in again["history"]]
+    assert lrs == pytest.approx([1e-2, 1e-3, 1e-3, 1e-4])
+    assert lrs == pytest.approx([h["lr"] for h in fresh["history"]])
+    for a, b in zip(again["history"], fresh["history"]):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4, abs=1e-6)
+    a = torch.load(out / "last.pth", weights_only=True)
+    b = torch.load(tmp_path / "fresh" / "last.pth", weights_only=True)
+    assert a["scheduler"]["milestones"] == b["scheduler"]["milestones"] == {1: 1, 3: 1}
 
 
 def test_the_contract_records_the_training_submaps_frame(tmp_path):

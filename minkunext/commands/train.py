@@ -125,7 +125,8 @@ def register(sub) -> None:
     _args.overrides_arg(p, "override config keys, e.g. lr=0.002 augmentation.erase_p=0.2")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pth with "
                    "OUT/config.yaml (--config / --set may change only epochs, val_every, "
-                   "time_budget_s and other keys that do not alter the weights)")
+                   "time_budget_s and other keys that do not alter the weights, and "
+                   "milestones after the epochs trained)")
     p.add_argument("--overwrite", action="store_true",
                    help="start over in an OUT that holds a run (its model.pth / last.pth are "
                    "replaced); without it, or --resume, such an OUT is refused")

@@ -67,11 +67,19 @@ class AugmentationConfig:
     rotate_max_deg: float = 5.0
     flip_p: Tuple[float, float, float] = (0.25, 0.25, 0.0)
     removal: str = "zero"
+    # imitating a spinning sensor on clouds of another (not released; off by default, applied
+    # before the released chain and whether or not it is enabled; see ``height_slab``/``squash_z``)
+    slab_p: float = 0.0
+    slab_height: Tuple[float, float] = (0.08, 0.14)
+    squash_p: float = 0.0
+    squash_scale: Tuple[float, float] = (0.1, 0.2)
 
     def __post_init__(self) -> None:
         """Normalise sequences to tuples and validate every field."""
         self.erase_scale = _pair("erase_scale", self.erase_scale, positive=True)
         self.erase_ratio = _pair("erase_ratio", self.erase_ratio, positive=True)
+        self.slab_height = _pair("slab_height", self.slab_height, positive=True)
+        self.squash_scale = _pair("squash_scale", self.squash_scale, positive=True)
         try:
             self.flip_p = tuple(float(v) for v in self.flip_p)
         except TypeError:
@@ -84,9 +92,16 @@ class AugmentationConfig:
             _non_negative("jitter_clip", self.jitter_clip)
         _check_range("remove_min/remove_max", self.remove_min, self.remove_max)
         _check_probability("erase_p", self.erase_p)
+        _check_probability("slab_p", self.slab_p)
+        _check_probability("squash_p", self.squash_p)
         _check_flip(self.flip_p)
         if self.removal not in _MODES:
             raise ValueError(f"removal: expected one of {_MODES}, got {self.removal!r}")
+
+    @property
+    def active(self) -> bool:
+        """Whether any step runs: the released chain or a sensor imitation."""
+        return self.enabled or self.slab_p > 0 or self.squash_p > 0
 
     @classmethod
     def field_names(cls) -> Tuple[str, ...]:
@@ -284,12 +299,50 @@ def erase_block(points: np.ndarray, rng: np.random.Generator, p: float = 0.4,
     return pts[~inside]
 
 
+def height_slab(points: np.ndarray, rng: np.random.Generator, p: float = 1.0,
+                height: Tuple[float, float] = (0.08, 0.14)) -> np.ndarray:
+    """With probability p keep only the points at most h ~ U(*height) above the cloud's lowest
+    one (deleted, whatever the removal mode: a spinning sensor never saw them): a facade seen
+    whole by a push-broom sensor cut to the band a spinning sensor at street level sees."""
+    pts = _check_points(points)
+    _check_rng(rng)
+    prob = _check_probability("p", p)
+    lo, hi = _pair("height", height, positive=True)
+    if not rng.random() < prob:
+        return pts.copy()
+    z = pts[:, 2]
+    return pts[z <= z.min() + rng.uniform(lo, hi)]
+
+
+def squash_z(points: np.ndarray, rng: np.random.Generator, p: float = 1.0,
+             scale: Tuple[float, float] = (0.1, 0.2)) -> np.ndarray:
+    """With probability p scale the heights above the cloud's lowest point by s ~ U(*scale):
+    every point kept, the height spread of a push-broom submap brought to a spinning one's."""
+    pts = _check_points(points)
+    _check_rng(rng)
+    prob = _check_probability("p", p)
+    lo, hi = _pair("scale", scale, positive=True)
+    if not rng.random() < prob:
+        return pts.copy()
+    out = pts.copy()
+    z0 = out[:, 2].min()
+    out[:, 2] = z0 + (out[:, 2] - z0) * np.float32(rng.uniform(lo, hi))
+    return out
+
+
 def augment_cloud(points: np.ndarray, cfg: AugmentationConfig,
                   rng: np.random.Generator) -> np.ndarray:
-    """The per-cloud chain: jitter, random point removal, translation, block erase (as released);
-    the input unchanged (as float32) when ``cfg.enabled`` is False, without drawing from rng."""
+    """The per-cloud chain: the sensor imitation where asked (``height_slab`` when
+    ``cfg.slab_p`` > 0, ``squash_z`` when ``cfg.squash_p`` > 0), then, when ``cfg.enabled``, the
+    released jitter, random point removal, translation and block erase. Nothing is drawn from
+    rng for a step that is off; with every step off the input comes back unchanged (as
+    float32)."""
     p = _check_points(points)
     _check_rng(rng)
+    if cfg.slab_p > 0:
+        p = height_slab(p, rng, cfg.slab_p, cfg.slab_height)
+    if cfg.squash_p > 0:
+        p = squash_z(p, rng, cfg.squash_p, cfg.squash_scale)
     if not cfg.enabled:
         return p.copy()
     p = jitter(p, rng, cfg.jitter_sigma, cfg.jitter_clip)

@@ -166,6 +166,22 @@ PRESETS: Dict[str, TrainConfig] = {
 # Keys a resumed run may change: they do not alter the weights a run reaches.
 RESUMABLE_CHANGES = ("epochs", "val_every", "val_batch_size", "time_budget_s", "num_workers",
                      "device", "tensorboard", "cache_clouds")
+# Keys a resumed run may change for the epochs it has not trained yet (see milestones_change)
+FUTURE_CHANGES = ("milestones",)
+
+
+def milestones_change(saved: Sequence[int], given: Sequence[int], epochs_done: int) -> Optional[str]:
+    """Why a resumed run cannot go on with ``given`` milestones after ``epochs_done`` completed
+    epochs of a run scheduled with ``saved`` (None: it can). Milestones may be added, moved or
+    dropped beyond the epochs trained; the ones at or before them made the past learning rates
+    and must stay."""
+    past = [m for m in saved if m <= epochs_done]
+    now = [m for m in given if m <= epochs_done]
+    if past == now:
+        return None
+    return (f"milestones={list(given)} changes the learning rate of the {epochs_done} epoch(s) "
+            f"already trained (their milestones {past}, given {now}); only milestones after "
+            f"epoch {epochs_done} may change")
 
 
 # ----------------------------------------------------------------------------- key reference
@@ -186,6 +202,12 @@ _AUGMENTATION_KEYS: Dict[str, Tuple[str, str]] = {
     "rotate_max_deg": (">= 0", "bound of the batch's rotation about z, degrees"),
     "flip_p": ("each in [0, 1], sum <= 1", "probabilities of negating x, y, z (one per batch)"),
     "removal": ("zero or drop", "removed points zeroed (as released) or dropped"),
+    "slab_p": ("in [0, 1]", "probability of cutting a cloud to a band above its lowest point "
+               "(spinning-sensor imitation, not released)"),
+    "slab_height": ("0 < min <= max", "(min, max) height of that band, normalised units"),
+    "squash_p": ("in [0, 1]", "probability of scaling a cloud's heights above its lowest point "
+                 "(spinning-sensor imitation)"),
+    "squash_scale": ("0 < min <= max", "(min, max) of that height scale"),
 }
 
 

@@ -49,7 +49,7 @@ def prepare_clouds(source: CloudSource, indices: Sequence[int], positions: Seque
     """Clouds of ``indices`` (at ``positions`` of the global batch) with the augmentation of that
     batch: per cloud from rng (seed, epoch, batch, position), per batch from (seed, epoch, batch)."""
     clouds = [source[int(i)] for i in indices]
-    if aug is None or not aug.enabled:
+    if aug is None or not aug.active:
         return clouds
     clouds = [augment_cloud(c, aug, np.random.default_rng([seed, epoch, batch_no, int(p)]))
               for c, p in zip(clouds, positions)]

@@ -21,8 +21,8 @@ from ..contract import RELEASED, InferenceContract, recorded_frame
 from ..data.pnv.tuples import TrainingSet
 from ..models import create_model
 from ..models.checkpoint import atomic_save, save_checkpoint
-from .config import (RESUMABLE_CHANGES, TrainConfig, config_from_dict, config_to_dict,
-                     dump_config, load_config)
+from .config import (FUTURE_CHANGES, RESUMABLE_CHANGES, TrainConfig, config_from_dict,
+                     config_to_dict, dump_config, load_config, milestones_change)
 from .data import BatchDataset, CloudSource, EpochKeys, to_sparse
 from .distributed import DistContext, local_device
 from .logger import ScalarLog
@@ -133,11 +133,15 @@ class Trainer:
         saved = config_to_dict(config_from_dict(st["config"], where=f"{path} config"))
         now = config_to_dict(self.cfg)
         changed = sorted(k for k in now if now[k] != saved.get(k))
-        fatal = [k for k in changed if k not in RESUMABLE_CHANGES]
+        fatal = [k for k in changed if k not in RESUMABLE_CHANGES + FUTURE_CHANGES]
         if fatal:
             raise TrainingError(f"{path}: was written with another {', '.join(fatal)} "
                                 f"({', '.join(f'{k}={saved.get(k)!r}' for k in fatal)}); resuming "
                                 "would not continue that run (start a new --out instead)")
+        if "milestones" in changed:
+            why = milestones_change(saved["milestones"], now["milestones"], st["epoch"])
+            if why:
+                raise TrainingError(f"{path}: {why} (start a new --out instead)")
         if changed:
             log.warning("resuming %s with changed %s", path, ", ".join(changed))
         if st["num_training_submaps"] != len(self.ts):
@@ -148,6 +152,7 @@ class Trainer:
         sched = dict(st["scheduler"])
         sched["milestones"] = Counter(sched["milestones"])
         self.scheduler.load_state_dict(sched)
+        self.scheduler.milestones = Counter(self.cfg.milestones)  # the same past, checked above
         if self.scaler is not None and st.get("scaler"):
             self.scaler.load_state_dict(st["scaler"])
         self.epoch, self.batch, self.step = st["epoch"], st["batch"], st["step"]
@@ -311,11 +316,12 @@ class Trainer:
                 if stop:  # after the epoch's last batch: end the epoch, then stop
                     break
             bar.close()
+            lr = self.optimizer.param_groups[0]["lr"]  # the rate this epoch trained with
             self.scheduler.step()
             self.epoch += 1
             self.batch = 0
             n = acc["steps"]
-            record = {"epoch": self.epoch, "lr": self.optimizer.param_groups[0]["lr"],
+            record = {"epoch": self.epoch, "lr": lr,
                       "epoch_s": acc["epoch_s"] + time.perf_counter() - t_epoch,
                       "data_s": acc["data_s"], "step_s": acc["step_s"], "steps": n,
                       **{k: v / max(n, 1) for k, v in acc["sums"].items()}}
@@ -369,7 +375,8 @@ def resume_config(out_dir, config: Optional[str] = None,
                   overrides: Sequence[str] = ()) -> TrainConfig:
     """The config a resumed run goes on with: the run's own ``out_dir/config.yaml`` with
     ``overrides`` applied. ``config`` (a preset or YAML) and ``overrides`` may only change keys
-    a resumed run may change (:data:`RESUMABLE_CHANGES`); any other differing key is refused by
+    a resumed run may change (:data:`RESUMABLE_CHANGES`, and milestones after the epochs
+    trained, checked when the checkpoint is loaded); any other differing key is refused by
     name."""
     path = Path(out_dir) / "config.yaml"
     if not path.is_file():
@@ -378,7 +385,7 @@ def resume_config(out_dir, config: Optional[str] = None,
     saved = load_config(path)
     given = load_config(config if config is not None else path, overrides)
     a, b = config_to_dict(saved), config_to_dict(given)
-    bad = [k for k in a if a[k] != b.get(k) and k not in RESUMABLE_CHANGES]
+    bad = [k for k in a if a[k] != b.get(k) and k not in RESUMABLE_CHANGES + FUTURE_CHANGES]
     if bad:
         k = bad[0]
         src = "--set" if config is None else f"--config {config}" + (" / --set" if overrides
