@@ -146,3 +146,32 @@ def open_town(town, preset: str, seed: int):
     town = Path(town)
     area = find_area(town) if (town / "synth" / "area.json").is_file() else None
     return town, area or town_or_reuse(town, preset, seed)
+
+
+def open_protocol(town, preset: str, seed: int, protocol=None):
+    """``open_town``, then (town, training set, evaluation area) of a sensor ``protocol`` (None:
+    the town's own training set and test runs)."""
+    from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
+    town, area = open_town(town, preset, seed)
+    if protocol:
+        ts, area = sensor_protocol(town, area, protocol)
+    else:
+        ts = area_training_tuples(town, area)
+    return town, ts, area
+
+
+def train_and_evaluate(cfg, ts, town, area, run_dir):
+    """Train (or continue) ``cfg`` in ``run_dir`` and evaluate it on ``area``: (training summary,
+    evaluation) or (summary, None) when training stopped before it completed (said in one line:
+    run again to continue)."""
+    from minkunext.evaluation.benchmark import evaluate_area
+    from minkunext.models import load_pretrained
+    from minkunext.training.trainer import Trainer
+    resume = (run_dir / "last.pth").is_file()
+    summary = Trainer(cfg, ts, town, run_dir, val_areas=[]).fit(resume=resume)
+    if summary["status"] != "completed":
+        print(f"{run_dir.name}: training {summary['status']} at epoch {summary['epochs']}; run "
+              "again to continue")
+        return summary, None
+    model = load_pretrained(run_dir / "model.pth")
+    return summary, evaluate_area(model, town, area, batch_size=16, progress=False)

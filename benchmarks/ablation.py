@@ -22,13 +22,12 @@ import inspect
 import json
 import sys
 import time
-from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import machine_line, open_town  # noqa: E402
+from _common import machine_line, open_protocol, train_and_evaluate  # noqa: E402
 
 PREFIX = "minkunext-ablation-"
 FINAL = "r5.3"  # = the released MinkUNeXt
@@ -117,6 +116,11 @@ def ablation_markdown(res: Dict, labels: Dict[str, str], meta: Dict[str, Dict]) 
     return "\n".join(rows) + "\n"
 
 
+def _in_paper_order(labels: Dict[str, str], res: Dict) -> Dict[str, str]:
+    """The evaluated steps of ``labels``, in the paper's order."""
+    return {s: labels[s] for s in variants() if s in labels and labels[s] in res["methods"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--town", required=True, help="town folder (generated with --preset if missing)")
@@ -142,18 +146,11 @@ def main() -> None:
         ap.error("--width: must be in (0, 1]")
 
     from minkunext.atomic import atomic_write_bytes
-    from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
-    from minkunext.evaluation.benchmark import evaluate_area
     from minkunext.evaluation.report import write_methods
-    from minkunext.models import load_pretrained
+    from minkunext.models.registry import parameter_count
     from minkunext.training.config import config_to_dict, load_config
-    from minkunext.training.trainer import Trainer
 
-    town, area = open_town(args.town, args.preset, args.seed)
-    if args.protocol:
-        ts, area = sensor_protocol(town, area, args.protocol)
-    else:
-        ts = area_training_tuples(town, area)
+    town, ts, area = open_protocol(args.town, args.preset, args.seed, args.protocol)
     out = town / (args.name or ("ablation" + (f"-{args.protocol}" if args.protocol else "")))
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(args.config, ["val_every=0", "time_budget_s=null", f"epochs={args.epochs}"]
@@ -165,7 +162,7 @@ def main() -> None:
     labels = {}
     print(f"{len(ts)} training submaps, evaluated on {area.name}; {len(steps)} variants x "
           f"{args.epochs} epochs at width {args.width}")
-    for step in [s for s in known if s in steps]:  # the paper's order
+    for step in dict.fromkeys(steps):  # in the order given (the table is in the paper's)
         opts = scaled_options(step, args.width, base.model_options.get("descriptor_dim"),
                               base.model_options.get("init"))
         cfg = dataclasses.replace(base, model=PREFIX + step, model_options=opts)
@@ -174,19 +171,14 @@ def main() -> None:
         if label in methods and meta.get(step, {}).get("config") == config_to_dict(cfg):
             continue
         run_dir = out / f"train-{step}"
-        resume = (run_dir / "last.pth").is_file()
         t0 = time.perf_counter()
-        summary = Trainer(cfg, ts, town, run_dir, val_areas=[]).fit(resume=resume)
-        if summary["status"] != "completed":
-            print(f"{step}: training {summary['status']} at epoch {summary['epochs']}; run again "
-                  "to continue")
+        summary, r = train_and_evaluate(cfg, ts, town, area, run_dir)
+        if r is None:
             return
-        model = load_pretrained(run_dir / "model.pth")
-        r = evaluate_area(model, town, area, batch_size=16, progress=False)
         methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
         meta[step] = {"config": config_to_dict(cfg), "training_s": summary["elapsed_s"],
                       "this_call_s": time.perf_counter() - t0,
-                      "parameters": sum(p.numel() for p in model.parameters())}
+                      "parameters": parameter_count(PREFIX + step, **opts)}
         extra = {"variants": meta, "training_submaps": len(ts), "machine": machine_line(),
                  "epochs": args.epochs, "width": args.width}
         files = write_methods(methods, out, area.name, extra=extra)
@@ -194,11 +186,10 @@ def main() -> None:
         got = res["methods"][label]
         print(f"{label}: AR@1 {got['ar@1']:.1f} [{got['ar@1_ci'][0]:.1f}, {got['ar@1_ci'][1]:.1f}]"
               f", trained {summary['elapsed_s'] / 60:.1f} min", flush=True)
-        atomic_write_bytes(out / "ablation.md", ablation_markdown(res, {
-            s: labels[s] for s in labels if labels[s] in res["methods"]}, meta).encode())
+        atomic_write_bytes(out / "ablation.md", ablation_markdown(
+            res, _in_paper_order(labels, res), meta).encode())
     res = json.loads((out / "results.json").read_text())
-    text = ablation_markdown(res, {s: labels[s] for s in labels if labels[s] in res["methods"]},
-                             meta)
+    text = ablation_markdown(res, _in_paper_order(labels, res), meta)
     atomic_write_bytes(out / "ablation.md", text.encode())
     print("\n" + text + f"\nwrote {out / 'ablation.md'}, {out / 'results.md'}")
 

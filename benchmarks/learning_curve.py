@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import machine_line, open_town  # noqa: E402
+from _common import machine_line, open_protocol, train_and_evaluate  # noqa: E402
 from compare import LEARNED  # noqa: E402
 
 
@@ -70,19 +70,11 @@ def main() -> None:
         ap.error("--epochs: every budget must be >= 1")
 
     from minkunext.atomic import atomic_write_bytes
-    from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
-    from minkunext.evaluation.benchmark import evaluate_area
     from minkunext.evaluation.difficulty import difficulty_report
     from minkunext.evaluation.report import write_methods
-    from minkunext.models import load_pretrained
     from minkunext.training.config import config_to_dict, load_config
-    from minkunext.training.trainer import Trainer
 
-    town, area = open_town(args.town, args.preset, args.seed)
-    if args.protocol:
-        ts, area = sensor_protocol(town, area, args.protocol)
-    else:
-        ts = area_training_tuples(town, area)
+    town, ts, area = open_protocol(args.town, args.preset, args.seed, args.protocol)
     out = town / (args.name or ("curve" + (f"-{args.protocol}" if args.protocol else "")))
     out.mkdir(parents=True, exist_ok=True)
     state_file = out / "points.json"
@@ -108,15 +100,10 @@ def main() -> None:
                 continue
             cfg = dataclasses.replace(configs[name], epochs=budget)
             run_dir = out / f"train-{name}"
-            resume = (run_dir / "last.pth").is_file()
             t0 = time.perf_counter()
-            summary = Trainer(cfg, ts, town, run_dir, val_areas=[]).fit(resume=resume)
-            if summary["status"] != "completed":
-                print(f"{name}: training {summary['status']} at epoch {summary['epochs']}; run "
-                      "again to continue")
+            summary, r = train_and_evaluate(cfg, ts, town, area, run_dir)
+            if r is None:
                 return
-            model = load_pretrained(run_dir / "model.pth")
-            r = evaluate_area(model, town, area, batch_size=16, progress=False)
             label = _label(name, budget)
             methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}
             files = write_methods(methods, out, area.name, extra=extra)
