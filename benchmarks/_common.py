@@ -175,3 +175,14 @@ def train_and_evaluate(cfg, ts, town, area, run_dir):
         return summary, None
     model = load_pretrained(run_dir / "model.pth")
     return summary, evaluate_area(model, town, area, batch_size=16, progress=False)
+
+
+def town_parser(doc: str):
+    """An argument parser with --town, --preset, --seed and --protocol (the runners on a town)."""
+    import argparse
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--town", required=True, help="town folder (generated with --preset if missing)")
+    ap.add_argument("--preset", default="bench")
+    ap.add_argument("--seed", type=int, default=0, help="town seed (when generated)")
+    ap.add_argument("--protocol", help="sensor protocol (same-sensor, cross-sensor, ...)")
+    return ap

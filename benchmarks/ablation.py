@@ -16,7 +16,6 @@ Run: python benchmarks/ablation.py --town BENCH [--preset bench] [--protocol sam
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import inspect
 import json
@@ -27,7 +26,8 @@ from typing import Dict, List, Optional, Tuple
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import machine_line, open_protocol, train_and_evaluate  # noqa: E402
+from _common import (machine_line, open_protocol, town_parser,  # noqa: E402
+                     train_and_evaluate)
 
 PREFIX = "minkunext-ablation-"
 FINAL = "r5.3"  # = the released MinkUNeXt
@@ -122,11 +122,7 @@ def _in_paper_order(labels: Dict[str, str], res: Dict) -> Dict[str, str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--town", required=True, help="town folder (generated with --preset if missing)")
-    ap.add_argument("--preset", default="bench")
-    ap.add_argument("--seed", type=int, default=0, help="town seed (when generated)")
-    ap.add_argument("--protocol", help="sensor protocol (same-sensor, cross-sensor, ...)")
+    ap = town_parser(__doc__)
     ap.add_argument("--epochs", type=int, default=3, help="the one budget of every variant")
     ap.add_argument("--width", type=float, default=0.25,
                     help="channel multiplier of every variant (1: the paper's sizes)")

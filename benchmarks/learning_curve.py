@@ -15,7 +15,6 @@ Run: python benchmarks/learning_curve.py --town BENCH [--preset bench] [--protoc
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -25,7 +24,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import machine_line, open_protocol, train_and_evaluate  # noqa: E402
+from _common import (machine_line, open_protocol, town_parser,  # noqa: E402
+                     train_and_evaluate)
 from compare import LEARNED  # noqa: E402
 
 
@@ -54,11 +54,7 @@ def _plot(points, path: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--town", required=True, help="town folder (generated with --preset if missing)")
-    ap.add_argument("--preset", default="bench")
-    ap.add_argument("--seed", type=int, default=0, help="town seed (when generated)")
-    ap.add_argument("--protocol", help="sensor protocol (same-sensor, cross-sensor, ...)")
+    ap = town_parser(__doc__)
     ap.add_argument("--models", nargs="+", default=list(LEARNED), choices=list(LEARNED))
     ap.add_argument("--epochs", nargs="+", type=int, default=[2, 6, 12, 24])
     ap.add_argument("--config", default="demo", help="training preset or YAML (every model)")
