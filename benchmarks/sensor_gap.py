@@ -51,10 +51,11 @@ def separability(a: np.ndarray, b: np.ndarray, seed: int = 0) -> float:
     return float((says_a(va).sum() + (~says_a(vb)).sum()) / (len(va) + len(vb)))
 
 
-def occupancy_recall_by_sensor(town: Path, area) -> Dict[Tuple[str, str], float]:
-    """AR@1 of the coarse occupancy descriptor for every (database sensor, query sensor): the
-    evaluation sets of every test run are built and described once; for each pair of sensors
-    the true neighbours of the other pairs of runs are dropped, so the protocol skips them."""
+def occupancy_recall_by_sensor(town: Path, area, describe=None) -> Dict[Tuple[str, str], float]:
+    """AR@1 of the coarse occupancy descriptor (or ``describe(cloud)``) for every (database
+    sensor, query sensor): the evaluation sets of every test run are built and described once;
+    for each pair of sensors the true neighbours of the other pairs of runs are dropped, so the
+    protocol skips them."""
     from dataclasses import replace
 
     from minkunext.data.pnv import build_evaluation_sets, read_submap
@@ -71,7 +72,8 @@ def occupancy_recall_by_sensor(town: Path, area) -> Dict[Tuple[str, str], float]
     def d(entry):
         p = entry["query"]
         if p not in desc:
-            desc[p] = occupancy_descriptor(read_submap(town / p, area.points_per_submap))
+            desc[p] = (describe or occupancy_descriptor)(read_submap(town / p,
+                                                                     area.points_per_submap))
         return desc[p]
     dd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in db]
     qd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in q]

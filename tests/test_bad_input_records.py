@@ -202,3 +202,31 @@ def test_synth_refuses_another_town_and_finishes_an_interrupted_rebuild(tmp_path
     assert files(tmp_path / "T") == files(tmp_path / "fresh")
     assert json.loads((tmp_path / "T" / "synth" / "synth_config.json").read_text())["state"] == \
         "done"
+
+
+def test_synth_frame_scale_is_recorded_checked_and_old_records_read_as_max(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    import numpy as np
+
+    from minkunext.data.synth import generate as gen
+    from minkunext.data.synth.presets import PRESETS
+    with pytest.raises(ValueError, match="scale: expected one of"):
+        gen.generate_town(tmp_path / "bad", "tiny", progress=False, runs=1, frame_scale="median")
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
+    seen = []
+    monkeypatch.setattr(gen, "scan", lambda *a, **k: np.zeros((1, 3), np.float32))
+    monkeypatch.setattr(gen, "build_submaps", lambda *a, options, **k: seen.append(options) or [])
+    gen.generate_town(tmp_path / "T", "tiny", progress=False, runs=1, frame_scale="crop")
+    assert {o.frame.scale for o in seen} == {"crop"} and len(seen) == 2  # test and training
+    # a record written before frame_scale existed is a town of the released "max" rule
+    base = tmp_path / "old" / "synth"
+    cfg = replace(PRESETS["tiny"], runs=1)
+    gen._begin_town(base, cfg, rebuild=False)
+    rec = json.loads((base / "synth_config.json").read_text())
+    del rec["frame_scale"]
+    (base / "synth_config.json").write_text(json.dumps(rec))
+    gen._begin_town(base, cfg, rebuild=False)  # the same town: resumes
+    (base / "synth_config.json").write_text(json.dumps(rec))  # old again (begin rewrote it)
+    with pytest.raises(ValueError, match=r"another configuration \(frame_scale: 'max' -> 'crop'\)"):
+        gen._begin_town(base, replace(cfg, frame_scale="crop"), rebuild=False)

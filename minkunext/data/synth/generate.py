@@ -77,6 +77,7 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         overrides["sensors"] = ()  # one sensor asked for: every run
     cfg = replace(cfg, **overrides)
     sensors = {r: _sensor(cfg, run_sensor(cfg, r)) for r in range(cfg.runs)}  # unknown: refused
+    SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale)  # a bad frame_scale: refused, named
     area = synth_area(cfg)
     root = Path(out_root)
     base = root / area.folder
@@ -116,7 +117,10 @@ def _begin_town(base: Path, cfg: SynthConfig, rebuild: bool) -> None:
     old = _town_record(base)
     want = json.loads(json.dumps(asdict(cfg)))
     if old is not None and not rebuild:
-        was = {k: v for k, v in old.items() if k != "state"}
+        # a record written before a key existed holds that key's default
+        was = {**json.loads(json.dumps(asdict(SynthConfig()))),
+               **{k: v for k, v in old.items() if k != "state"}} if not old.get("unreadable") \
+            else dict(old)
         if was != want:
             diff = ", ".join(f"{k}: {was.get(k)!r} -> {want.get(k)!r}" for k in sorted(
                 set(was) | set(want)) if was.get(k) != want.get(k)) or "unreadable record"
@@ -163,7 +167,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
                 (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
                 (TRAIN_SUBMAP_DIR, TRAIN_LOCATIONS_CSV, cfg.train_spacing, "train")):
             opts = SubmapOptions(length=cfg.length, spacing=spacing, min_scan_points=10,
-                                 frame=SubmapFrame(crop=cfg.crop, scale="max"))
+                                 frame=SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale))
             counts: dict = {}  # resume keeps only files still as this configuration wrote
             loc = build_submaps([_const(s) for s in scans], poses, root / area.folder, run,
                                 timestamps=stamps, options=opts, sensor_to_world=calib,

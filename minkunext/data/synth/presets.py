@@ -22,6 +22,9 @@ class SynthConfig:
     moving: int = 12
     seed: int = 0
     sensors: Tuple[str, ...] = ()  # sensor of each run, cycled; empty: every run ``sensor``
+    # the submap frame's scale rule: "max" (each submap's own extent, the released benchmark's
+    # rule) or "crop" (the crop radius: one metric cell size for every submap and sensor)
+    frame_scale: str = "max"
 
 
 PRESETS: Dict[str, SynthConfig] = {
