@@ -84,31 +84,31 @@ def test_resume_config_is_the_runs_own(toy, tmp_path):
 
 
 def test_a_resumed_run_may_move_milestones_it_has_not_reached(toy, full, tmp_path):
-    """Two epochs at milestones (1,), resumed to four with a milestone added at 3: the same
-    run as one scheduled (1, 3) from the start; changing a milestone already passed is refused
-    (after two epochs the third epoch's rate is set: milestone 2 is in the past)."""
+    """A run begun without milestones, stopped inside epoch 1 and resumed with milestone 1, is
+    the run scheduled (1,) from the start; after two epochs a milestone at 2 is in the past (the
+    third epoch's rate is set) and is refused."""
+    import shutil
+
     import torch
     from minkunext.training.trainer import TrainingError
     root, _, ts = toy
     out = tmp_path / "run"
-    import shutil
-    shutil.copytree(Path(full["last"]).parent, out)
+    part = _stopping_at(0, 1)(_cfg(milestones=()), ts, root, out, progress=False)
+    assert part.fit()["status"] == "interrupted"
+    cfg = resume_config(out, overrides=["milestones=[1]"])
+    assert cfg.milestones == (1,)
+    again = Trainer(cfg, ts, root, out, progress=False).fit(resume=True)
+    assert [h["lr"] for h in again["history"]] == pytest.approx([1e-2, 1e-3])
+    assert [h["lr"] for h in again["history"]] == pytest.approx([h["lr"] for h in full["history"]])
+    for a, b in zip(again["history"], full["history"]):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4, abs=1e-6)
+    st = torch.load(out / "last.pth", weights_only=True)
+    assert st["scheduler"]["milestones"] == {1: 1}
+    done = tmp_path / "done"
+    shutil.copytree(Path(full["last"]).parent, done)
     with pytest.raises(TrainingError, match=r"changes the learning rate of the 2 epoch\(s\) "
                        r"already trained \(their milestones \[1\], given \[2\]\)"):
-        Trainer(_cfg(epochs=3, milestones=(2,)), ts, root, out, progress=False).fit(resume=True)
-    assert resume_config(out, overrides=["epochs=4", "milestones=[1, 3]"]).milestones == (1, 3)
-    cfg = resume_config(out, overrides=["epochs=4", "milestones=[1, 3]"])
-    again = Trainer(cfg, ts, root, out, progress=False).fit(resume=True)
-    fresh = Trainer(_cfg(epochs=4, milestones=(1, 3)), ts, root, tmp_path / "fresh",
-                    progress=False).fit()
-    lrs = [h["lr"] for h in again["history"]]
-    assert lrs == pytest.approx([1e-2, 1e-3, 1e-3, 1e-4])
-    assert lrs == pytest.approx([h["lr"] for h in fresh["history"]])
-    for a, b in zip(again["history"], fresh["history"]):
-        assert a["loss"] == pytest.approx(b["loss"], rel=1e-4, abs=1e-6)
-    a = torch.load(out / "last.pth", weights_only=True)
-    b = torch.load(tmp_path / "fresh" / "last.pth", weights_only=True)
-    assert a["scheduler"]["milestones"] == b["scheduler"]["milestones"] == {1: 1, 3: 1}
+        Trainer(_cfg(epochs=3, milestones=(2,)), ts, root, done, progress=False).fit(resume=True)
 
 
 def test_the_contract_records_the_training_submaps_frame(tmp_path):
