@@ -151,10 +151,12 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(args.config, ["val_every=0", "time_budget_s=null", f"epochs={args.epochs}"]
                        + list(args.set))
-    known_methods = json.loads((out / "results.json").read_text()) \
+    previous = json.loads((out / "results.json").read_text()) \
         if (out / "results.json").is_file() else {}
-    methods = known_methods.get("methods", {})
-    meta = known_methods.get("variants", {})
+    methods = previous.get("methods", {})
+    meta = previous.get("variants", {})  # filled in as the variants are trained
+    extra = {"variants": meta, "training_submaps": len(ts), "machine": machine_line(),
+             "epochs": args.epochs, "width": args.width}
     labels = {}
     print(f"{len(ts)} training submaps, evaluated on {area.name}; {len(steps)} variants x "
           f"{args.epochs} epochs at width {args.width}")
@@ -162,8 +164,7 @@ def main() -> None:
         opts = scaled_options(step, args.width, base.model_options.get("descriptor_dim"),
                               base.model_options.get("init"))
         cfg = dataclasses.replace(base, model=PREFIX + step, model_options=opts)
-        label = f"{step.upper()}"
-        labels[step] = label
+        labels[step] = label = step.upper()
         if label in methods and meta.get(step, {}).get("config") == config_to_dict(cfg):
             continue
         run_dir = out / f"train-{step}"
@@ -175,8 +176,6 @@ def main() -> None:
         meta[step] = {"config": config_to_dict(cfg), "training_s": summary["elapsed_s"],
                       "this_call_s": time.perf_counter() - t0,
                       "parameters": parameter_count(PREFIX + step, **opts)}
-        extra = {"variants": meta, "training_submaps": len(ts), "machine": machine_line(),
-                 "epochs": args.epochs, "width": args.width}
         files = write_methods(methods, out, area.name, extra=extra)
         res = json.loads(files["json"].read_text())
         got = res["methods"][label]

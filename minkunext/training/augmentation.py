@@ -299,34 +299,40 @@ def erase_block(points: np.ndarray, rng: np.random.Generator, p: float = 0.4,
     return pts[~inside]
 
 
+def _maybe_draw(points: np.ndarray, rng: np.random.Generator, p: float,
+                bounds: Tuple[float, float], name: str) -> Tuple[np.ndarray, Optional[float]]:
+    """The checked points and, with probability p, a value ~ U(*bounds) (else None): the one
+    draw of a step applied to a cloud at random."""
+    pts = _check_points(points)
+    _check_rng(rng)
+    prob = _check_probability("p", p)
+    lo, hi = _pair(name, bounds, positive=True)
+    if not rng.random() < prob:
+        return pts, None
+    return pts, rng.uniform(lo, hi)
+
+
 def height_slab(points: np.ndarray, rng: np.random.Generator, p: float = 1.0,
                 height: Tuple[float, float] = (0.08, 0.14)) -> np.ndarray:
     """With probability p keep only the points at most h ~ U(*height) above the cloud's lowest
     one (deleted, whatever the removal mode: a spinning sensor never saw them): a facade seen
     whole by a push-broom sensor cut to the band a spinning sensor at street level sees."""
-    pts = _check_points(points)
-    _check_rng(rng)
-    prob = _check_probability("p", p)
-    lo, hi = _pair("height", height, positive=True)
-    if not rng.random() < prob:
+    pts, h = _maybe_draw(points, rng, p, height, "height")
+    if h is None:
         return pts.copy()
     z = pts[:, 2]
-    return pts[z <= z.min() + rng.uniform(lo, hi)]
+    return pts[z <= z.min() + h]
 
 
 def squash_z(points: np.ndarray, rng: np.random.Generator, p: float = 1.0,
              scale: Tuple[float, float] = (0.1, 0.2)) -> np.ndarray:
     """With probability p scale the heights above the cloud's lowest point by s ~ U(*scale):
     every point kept, the height spread of a push-broom submap brought to a spinning one's."""
-    pts = _check_points(points)
-    _check_rng(rng)
-    prob = _check_probability("p", p)
-    lo, hi = _pair("scale", scale, positive=True)
-    if not rng.random() < prob:
-        return pts.copy()
+    pts, s = _maybe_draw(points, rng, p, scale, "scale")
     out = pts.copy()
-    z0 = out[:, 2].min()
-    out[:, 2] = z0 + (out[:, 2] - z0) * np.float32(rng.uniform(lo, hi))
+    if s is not None:
+        z0 = out[:, 2].min()
+        out[:, 2] = z0 + (out[:, 2] - z0) * np.float32(s)
     return out
 
 

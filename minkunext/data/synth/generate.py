@@ -77,13 +77,13 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         overrides["sensors"] = ()  # one sensor asked for: every run
     cfg = replace(cfg, **overrides)
     sensors = {r: _sensor(cfg, run_sensor(cfg, r)) for r in range(cfg.runs)}  # unknown: refused
-    SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale)  # a bad frame_scale: refused, named
+    frame = SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale)  # a bad frame_scale: refused
     area = synth_area(cfg)
     root = Path(out_root)
     base = root / area.folder
     with output_lock(root, "minkunext synth"):
         _begin_town(base, cfg, rebuild)
-        stats = _generate(root, base, cfg, area, sensors, progress)
+        stats = _generate(root, base, cfg, area, sensors, frame, progress)
         _write_town_record(base, cfg, "done")
     return stats
 
@@ -132,7 +132,7 @@ def _begin_town(base: Path, cfg: SynthConfig, rebuild: bool) -> None:
 
 
 def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dict,
-              progress: bool) -> dict:
+              frame: SubmapFrame, progress: bool) -> dict:
     atomic_write_bytes(base / "area.json", area_to_json(area))
     town = make_town(cfg.seed, cfg.blocks)
     route = serpentine_loop(town)
@@ -167,7 +167,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
                 (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
                 (TRAIN_SUBMAP_DIR, TRAIN_LOCATIONS_CSV, cfg.train_spacing, "train")):
             opts = SubmapOptions(length=cfg.length, spacing=spacing, min_scan_points=10,
-                                 frame=SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale))
+                                 frame=frame)
             counts: dict = {}  # resume keeps only files still as this configuration wrote
             loc = build_submaps([_const(s) for s in scans], poses, root / area.folder, run,
                                 timestamps=stamps, options=opts, sensor_to_world=calib,
