@@ -10,7 +10,7 @@ rewritten after each); stop any time (Ctrl-C) and run the same command again to 
 
 Run: python benchmarks/ablation.py --town BENCH [--preset bench] [--protocol same-sensor]
      [--epochs 3] [--width 0.25] [--variants g1.1 g3.2 r5.3 ...] [--config demo]
-     [--set k=v ...] [--name NAME]
+     [--set k=v ...] [--block-option norm=layer ...] [--name NAME]
      -> TOWN/NAME (default ablation[-PROTOCOL])/results.{md,json}, ablation.md, one training
         folder per variant
 """
@@ -21,7 +21,7 @@ import inspect
 import json
 import sys
 import time
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -45,8 +45,9 @@ def variants() -> List[str]:
 
 
 def scaled_options(step: str, width: float, descriptor_dim: Optional[int],
-                   init: Optional[str]) -> Dict:
-    """Model options of a variant at ``width`` times its channels (stem included, >= 4 each)."""
+                   init: Optional[str], block_options: Optional[Dict] = None) -> Dict:
+    """Model options of a variant at ``width`` times its channels (stem included, >= 4 each);
+    ``block_options`` replace those entries of the variant's own (e.g. ``{"norm": "layer"}``)."""
     from minkunext.models.minkunext import MinkUNeXt
     from minkunext.models.registry import model_config
     cfg = model_config(PREFIX + step)
@@ -57,6 +58,20 @@ def scaled_options(step: str, width: float, descriptor_dim: Optional[int],
         out["descriptor_dim"] = descriptor_dim
     if init is not None:
         out["init"] = init
+    if block_options:
+        out["block_options"] = {**cfg.get("block_options", {}), **block_options}
+    return out
+
+
+def parse_block_options(items: Sequence[str]) -> Dict:
+    """``KEY=VALUE`` strings (values read as YAML) into a dict; ValueError naming a bad one."""
+    import yaml
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--block-option: expected KEY=VALUE, got {item!r}")
+        out[key.strip()] = yaml.safe_load(value)
     return out
 
 
@@ -129,8 +144,14 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", help="steps to train (default: all registered)")
     ap.add_argument("--config", default="demo", help="training preset or YAML (every variant)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--block-option", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="replace an entry of every variant's block options (e.g. norm=layer)")
     ap.add_argument("--name", help="output folder under the town")
     args = ap.parse_args()
+    try:
+        block_options = parse_block_options(args.block_option)
+    except ValueError as e:
+        ap.error(str(e))
     known = variants()
     steps = args.variants or known
     bad = [s for s in steps if s not in known]
@@ -146,6 +167,13 @@ def main() -> None:
     from minkunext.models.registry import parameter_count
     from minkunext.training.config import config_to_dict, load_config
 
+    if block_options:  # every variant must build with them before anything trains
+        from minkunext.models import create_model
+        for step in steps:
+            try:
+                create_model(PREFIX + step, **scaled_options(step, 0.1, None, None, block_options))
+            except (TypeError, ValueError) as e:
+                ap.error(f"--block-option {args.block_option}: variant {step}: {e}")
     town, ts, area = open_protocol(args.town, args.preset, args.seed, args.protocol)
     out = town / (args.name or ("ablation" + (f"-{args.protocol}" if args.protocol else "")))
     out.mkdir(parents=True, exist_ok=True)
@@ -156,13 +184,13 @@ def main() -> None:
     methods = previous.get("methods", {})
     meta = previous.get("variants", {})  # filled in as the variants are trained
     extra = {"variants": meta, "training_submaps": len(ts), "machine": machine_line(),
-             "epochs": args.epochs, "width": args.width}
+             "epochs": args.epochs, "width": args.width, "block_options": block_options}
     labels = {}
     print(f"{len(ts)} training submaps, evaluated on {area.name}; {len(steps)} variants x "
           f"{args.epochs} epochs at width {args.width}")
     for step in dict.fromkeys(steps):  # in the order given (the table is in the paper's)
         opts = scaled_options(step, args.width, base.model_options.get("descriptor_dim"),
-                              base.model_options.get("init"))
+                              base.model_options.get("init"), block_options)
         cfg = dataclasses.replace(base, model=PREFIX + step, model_options=opts)
         labels[step] = label = step.upper()
         if label in methods and meta.get(step, {}).get("config") == config_to_dict(cfg):

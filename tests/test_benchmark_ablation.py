@@ -31,6 +31,15 @@ def test_the_final_step_at_quarter_width_is_the_demo_network(ablation):
     # G2.1's decoder (128, 128, 128, 128) at a tenth, never below 4 channels
     assert ablation.scaled_options("g2.1", 0.1, None, None)["planes"] == (4, 6, 13, 26, 13, 13,
                                                                           13, 13)
+    # --block-option: replaces one entry of the variant's own block options, keeps the rest
+    r32 = ablation.scaled_options("r3.2", 0.25, None, None,
+                                  ablation.parse_block_options(["norm=layer"]))
+    assert r32["block_options"] == {"first_kernel": 3, "expansion": 4, "norm": "layer",
+                                    "activation": "gelu"}
+    assert ablation.parse_block_options(["expansion=2", "norm=batch"]) == {"expansion": 2,
+                                                                           "norm": "batch"}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        ablation.parse_block_options(["norm"])
 
 
 def test_table_and_verdicts_from_paired_differences(ablation):
