@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Optional, Union
+from typing import List, Optional, Union
 
 import numpy as np
 
@@ -27,6 +27,8 @@ log = logging.getLogger(__name__)
 
 
 CONFIG_NAME = "synth_config.json"  # the configuration and state (building / done) of a town
+PREVOXEL = 0.05  # metres: a submap's accumulated scans keep one point per cell of this size
+MIN_SCAN_POINTS = 10  # scans with fewer points are left out of submaps
 
 
 def synth_area(cfg: SynthConfig, folder: str = "synth") -> Area:
@@ -60,6 +62,58 @@ def _sensor(cfg: SynthConfig, name: Optional[str] = None):
     raise ValueError(f"sensor: unknown {name!r}, expected 'spinning' or 'pushbroom'")
 
 
+def synth_frame(cfg: SynthConfig) -> SubmapFrame:
+    """The submap frame of a town's submaps."""
+    return SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale)
+
+
+def submap_options(cfg: SynthConfig, frame: SubmapFrame, spacing: float) -> SubmapOptions:
+    """How a town's runs are grouped into submaps every ``spacing`` metres."""
+    return SubmapOptions(length=cfg.length, spacing=spacing, min_scan_points=MIN_SCAN_POINTS,
+                         frame=frame)
+
+
+@dataclass(frozen=True)
+class SimulatedRun:
+    """One run's scans (sensor frame), vehicle poses, times, GPS-reported positions,
+    timestamps, sensor-to-vehicle calibration and rays cast."""
+
+    scans: List[np.ndarray]
+    poses: np.ndarray
+    times: np.ndarray
+    reported: np.ndarray
+    stamps: List[int]
+    calib: np.ndarray
+    rays: int
+
+
+def town_extent(town) -> tuple:
+    """The ground quad of a town: one block pitch beyond it on every side."""
+    pitch = town.block + town.road
+    return (-pitch, -pitch, town.size + pitch, town.size + pitch)
+
+
+def simulate_run(cfg: SynthConfig, town, r: int, sensor) -> SimulatedRun:
+    """Drive run ``r`` through ``town`` and ray-cast every scan of ``sensor`` (seeded by the
+    configuration's seed and ``r``: the same scans every call)."""
+    rng = np.random.default_rng([cfg.seed, r])
+    caster = RayCaster(objects_to_triangles(run_objects(town, r, cfg.seed, cfg.change),
+                                            town_extent(town), seed=cfg.seed + r))
+    lane = float(rng.choice([1.8, 1.8, 5.0]) + rng.uniform(-0.4, 0.4))
+    spacing = cfg.line_spacing if run_sensor(cfg, r) == "pushbroom" else cfg.scan_spacing
+    poses, times = drive(serpentine_loop(town), spacing, lane=lane, reverse=bool(r % 2),
+                         start=float(rng.uniform(0, 2 * cfg.train_spacing)))
+    scans = []
+    for pose, t in zip(poses, times):
+        moving = moving_objects(town, r, float(t), cfg.seed, cfg.moving)
+        scans.append(scan(sensor, caster, pose, moving, rng))
+    reported = poses[:, :3, 3].copy()
+    reported[:, :2] += gps_noise(len(poses), rng)
+    stamps = [1_600_000_000_000_000 + r * 10_000_000_000 + int(t * 1e6) for t in times]
+    return SimulatedRun(scans, poses, times, reported, stamps, sensor_offset(sensor),
+                        len(poses) * len(sensor.directions()))
+
+
 def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
                   progress: bool = True, rebuild: bool = False, **overrides) -> dict:
     """Simulate every run and write the benchmark layout under ``out_root/synth``. Resumable:
@@ -77,7 +131,7 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
         overrides["sensors"] = ()  # one sensor asked for: every run
     cfg = replace(cfg, **overrides)
     sensors = {r: _sensor(cfg, run_sensor(cfg, r)) for r in range(cfg.runs)}  # unknown: refused
-    frame = SubmapFrame(crop=cfg.crop, scale=cfg.frame_scale)  # a bad frame_scale: refused
+    frame = synth_frame(cfg)  # a bad frame_scale: refused
     area = synth_area(cfg)
     root = Path(out_root)
     base = root / area.folder
@@ -135,46 +189,28 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
               frame: SubmapFrame, progress: bool) -> dict:
     atomic_write_bytes(base / "area.json", area_to_json(area))
     town = make_town(cfg.seed, cfg.blocks)
-    route = serpentine_loop(town)
-    pitch = town.block + town.road
-    extent = (-pitch, -pitch, town.size + pitch, town.size + pitch)
     stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
              "train_submaps": 0, "rebuilt": 0}
     for r in range(cfg.runs):
-        rng = np.random.default_rng([cfg.seed, r])
-        run, sensor = run_name(r), sensors[r]
+        run = run_name(r)
         t0 = time.perf_counter()
-        caster = RayCaster(objects_to_triangles(run_objects(town, r, cfg.seed, cfg.change),
-                                                extent, seed=cfg.seed + r))
-        lane = float(rng.choice([1.8, 1.8, 5.0]) + rng.uniform(-0.4, 0.4))
-        spacing = cfg.line_spacing if run_sensor(cfg, r) == "pushbroom" else cfg.scan_spacing
-        poses, times = drive(route, spacing, lane=lane, reverse=bool(r % 2),
-                             start=float(rng.uniform(0, 2 * cfg.train_spacing)))
-        scans = []
-        for pose, t in zip(poses, times):
-            moving = moving_objects(town, r, float(t), cfg.seed, cfg.moving)
-            scans.append(scan(sensor, caster, pose, moving, rng))
-        stats["rays"] += len(poses) * len(sensor.directions())
-        stats["scans"] += len(poses)
+        sim = simulate_run(cfg, town, r, sensors[r])
+        stats["rays"] += sim.rays
+        stats["scans"] += len(sim.poses)
         t1 = time.perf_counter()
         stats["sim_s"] += t1 - t0
-        reported = poses[:, :3, 3].copy()
-        reported[:, :2] += gps_noise(len(poses), rng)
-        stamps = [1_600_000_000_000_000 + r * 10_000_000_000 + int(t * 1e6) for t in times]
-        calib = sensor_offset(sensor)
         memo: dict = {}
         for subdir, csv_name, spacing, key in (
                 (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
                 (TRAIN_SUBMAP_DIR, TRAIN_LOCATIONS_CSV, cfg.train_spacing, "train")):
-            opts = SubmapOptions(length=cfg.length, spacing=spacing, min_scan_points=10,
-                                 frame=frame)
+            opts = submap_options(cfg, frame, spacing)
             counts: dict = {}  # resume keeps only files still as this configuration wrote
-            loc = build_submaps([_const(s) for s in scans], poses, root / area.folder, run,
-                                timestamps=stamps, options=opts, sensor_to_world=calib,
-                                csv_name=csv_name, subdir=subdir, skip_bad=True,
-                                progress=progress, reported_positions=reported,
-                                prevoxel=0.05, memo=memo, rebuild=True, counts=counts,
-                                source={"synth": asdict(cfg)})
+            loc = build_submaps([_const(s) for s in sim.scans], sim.poses, root / area.folder,
+                                run, timestamps=sim.stamps, options=opts,
+                                sensor_to_world=sim.calib, csv_name=csv_name, subdir=subdir,
+                                skip_bad=True, progress=progress,
+                                reported_positions=sim.reported, prevoxel=PREVOXEL, memo=memo,
+                                rebuild=True, counts=counts, source={"synth": asdict(cfg)})
             stats["rebuilt"] += counts.get("changed", 0)
             stats[f"{key}_submaps"] += len(loc)
         stats["prep_s"] += time.perf_counter() - t1
