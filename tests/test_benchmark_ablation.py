@@ -1,21 +1,14 @@
 """benchmarks/ablation.py: the variants it trains, their scaled sizes, the paper's table and
 the verdict on each of the paper's orderings (from a results file, no training)."""
-import importlib.util
-from pathlib import Path
 
 import pytest
+from scripts import load_script
 
 from minkunext.training.config import PRESETS
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 @pytest.fixture(scope="module")
 def ablation():
-    spec = importlib.util.spec_from_file_location("ablation_bench", ROOT / "benchmarks" / "ablation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/ablation.py")
 
 
 def test_every_step_of_the_paper_in_its_order(ablation):

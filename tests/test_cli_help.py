@@ -121,12 +121,8 @@ def test_train_list_keys_prints_every_key_with_type_default_and_range(capsys):
 
 def test_the_cli_reference_page_is_up_to_date():
     """docs/cli.md is generated from the parsers: `python tools/cli_reference.py` rewrites it."""
-    import importlib.util
-    from pathlib import Path
-    tool = Path(__file__).resolve().parents[1] / "tools" / "cli_reference.py"
-    spec = importlib.util.spec_from_file_location("cli_reference", tool)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from scripts import load_script
+    mod = load_script("tools/cli_reference.py")
     text = mod.render()
     assert "## minkunext localize" in text and "`--list-keys`" in text
     assert mod.PAGE.read_text() == text, "docs/cli.md is out of date: python tools/cli_reference.py"

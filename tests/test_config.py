@@ -4,13 +4,13 @@ line naming where it came from, the key, the rule and the value, through a dict,
 ``docs/configuration.md``) matches what is enforced. Also the config-like numbers outside the
 training config: model constructor arguments and an area's radii."""
 import dataclasses
-import importlib.util
 import json
 import math
 import re
 from pathlib import Path
 
 import pytest
+from scripts import load_script
 
 from minkunext.training.augmentation import AugmentationConfig
 from minkunext.training.config import (PRESETS, TrainConfig, config_from_dict, config_keys,
@@ -303,11 +303,7 @@ def test_documented_bounds_are_the_enforced_ones(info):
 
 
 def _reference_tool():
-    spec = importlib.util.spec_from_file_location("config_reference",
-                                                  ROOT / "tools" / "config_reference.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("tools/config_reference.py")
 
 
 def test_docs_configuration_page_is_generated_and_up_to_date():

@@ -331,14 +331,10 @@ REAL = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "d
 @pytest.mark.shared_data
 def test_real_kitti_scans_through_a_bag_and_odometry(tmp_path):
     pytest.importorskip("kiss_icp")
-    import importlib.util
     from minkunext.data.readers import read_points
     from minkunext.data.recording import odometry_poses, read_recording
-    spec = importlib.util.spec_from_file_location(
-        "_bench_refine", __import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"
-        / "refine.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    from scripts import load_script
+    bench = load_script("benchmarks/refine.py")
     ts = _types(False)
     frames = range(6)
     scans = [read_points(REAL / "kitti00" / f"{f:06d}.bin").astype(np.float32) for f in frames]

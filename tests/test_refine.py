@@ -143,11 +143,8 @@ def test_real_kitti_revisit_from_the_opposite_heading():
 @pytest.mark.shared_data
 def test_real_kitti00_pair_turned_150_degrees_matches_ground_truth():
     pytest.importorskip("small_gicp")
-    import importlib.util
-    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "refine.py"
-    spec = importlib.util.spec_from_file_location("_bench_refine", bench)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from scripts import load_script
+    mod = load_script("benchmarks/refine.py")
     kitti00_truth = mod.kitti00_truth  # GT poses in the Velodyne frame (sequence 00's Tr)
     from minkunext.data.readers import read_points
     from minkunext.mapping.refine import pose_errors, register, yaw_matrix

@@ -1,24 +1,16 @@
 """benchmarks/sensor_gap.py --coverage: voxel shares, and world-frame submaps of a tiny town that
 are the generator's submaps before normalisation."""
-import importlib.util
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts import load_script
 
 pytest.importorskip("embreex")
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 @pytest.fixture(scope="module")
 def gap():
-    spec = importlib.util.spec_from_file_location("sensor_gap_bench",
-                                                  ROOT / "benchmarks" / "sensor_gap.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/sensor_gap.py")
 
 
 def test_voxel_shares_of_known_sets(gap):
