@@ -104,6 +104,11 @@ def ablation_markdown(res: Dict, labels: Dict[str, str], meta: Dict[str, Dict]) 
     final = labels.get(FINAL)
     rows = ["| ID | change | paper AR@1 (Oxford) | AR@1 here | AR@1% here | minus final (paired) "
             "| parameters | training min |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    changed = res.get("block_options")
+    if changed:  # not the paper's variants: say so above the table
+        said = ", ".join(f"{k}={v}" for k, v in changed.items())
+        rows[:0] = [f"Every variant trained with its block options changed ({said}): these are "
+                    "not the paper's variants.", ""]
     for step, label in labels.items():
         m = methods[label]
         e = model_entry(PREFIX + step)

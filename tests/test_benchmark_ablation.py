@@ -56,5 +56,9 @@ def test_table_and_verdicts_from_paired_differences(ablation):
     assert rows["| G1.3 -> G2.2"].endswith("| -1.0 [-2.5, +0.5] | undecided |")
     assert ablation.verdict(-3.0, (-4.0, -2.0)) == "reversed"
     assert not any(k.startswith("| G2.2 -> G3.2") for k in rows)  # G3.2 was not trained
+    assert text.startswith("| ID |")  # the paper's variants: no warning line
+    swapped = ablation.ablation_markdown(dict(res, block_options={"norm": "layer"}), labels, meta)
+    assert swapped.startswith("Every variant trained with its block options changed "
+                              "(norm=layer): these are not the paper's variants.\n\n| ID |")
     lone = ablation.ablation_markdown(res, {"g1.1": "G1.1", "r5.3": "R5.3"}, meta)
     assert lone.rstrip().endswith("(no step of the paper's path has both of its variants trained)")
