@@ -129,7 +129,8 @@ def test_cross_sensor_protocols_select_runs_by_sensor(mixed, tiny):
         "run_00": "spinning", "run_01": "spinning", "run_02": "pushbroom", "run_03": "pushbroom"}
     runs_of = {"cross-sensor": ({"run_02", "run_03"}, ("run_00", "run_01")),
                "cross-sensor-reverse": ({"run_00", "run_01"}, ("run_02", "run_03")),
-               "same-sensor": ({"run_00", "run_01"}, ("run_00", "run_01"))}
+               "same-sensor": ({"run_00", "run_01"}, ("run_00", "run_01")),
+               "two-sensor": ({"run_00", "run_01", "run_02", "run_03"}, ("run_00", "run_01"))}
     for protocol, (train_runs, test_runs) in runs_of.items():
         ts, ev = sensor_protocol(root, area, protocol)
         # (in the tiny town, odd runs drive inside the test rectangle: no training submaps)
@@ -138,6 +139,8 @@ def test_cross_sensor_protocols_select_runs_by_sensor(mixed, tiny):
         db, q = build_evaluation_sets(root, ev)  # the same evaluation code, fewer runs
         assert len(db) == 2 and all(e["query"].split("/")[1] in test_runs for d in db
                                     for e in d.values())
+    ts, _ = sensor_protocol(root, area, "two-sensor")  # both sensors' training submaps
+    assert {p.split("/")[1] for p in ts.paths} == {"run_00", "run_02"}
     with pytest.raises(ValueError, match="protocol: unknown 'sideways'"):
         sensor_protocol(root, area, "sideways")
     troot, _ = tiny  # every run spinning: a push-broom protocol is refused by name

@@ -12,12 +12,13 @@ PREFIX = "sensor/"
 # the kinds of LiDAR a run can be recorded with (the synthetic town has one of each)
 SENSOR_KINDS: Tuple[str, ...] = ("spinning", "pushbroom")
 
-# name -> (sensor of the training runs, sensor of the test runs)
-SENSOR_PROTOCOLS: Dict[str, Tuple[str, str]] = {
+# name -> (sensor of the training runs, None: every run; sensor of the test runs)
+SENSOR_PROTOCOLS: Dict[str, Tuple[Optional[str], str]] = {
     "same-sensor": ("spinning", "spinning"),
     "same-sensor-pushbroom": ("pushbroom", "pushbroom"),
     "cross-sensor": ("pushbroom", "spinning"),  # the paper's baseline: Oxford's push-broom -> Velodyne
     "cross-sensor-reverse": ("spinning", "pushbroom"),
+    "two-sensor": (None, "spinning"),  # trained on both sensors' runs (cross-sensor positives)
 }
 
 
@@ -57,8 +58,8 @@ def sensor_area(area: Union[str, Area], sensor: str, runs: Optional[Sequence[str
                    test_runs=tuple(select_runs(area, pool, sensor)))
 
 
-def protocol_sensors(protocol: str) -> Tuple[str, str]:
-    """(training sensor, test sensor) of a named sensor protocol."""
+def protocol_sensors(protocol: str) -> Tuple[Optional[str], str]:
+    """(training sensor, None for every run; test sensor) of a named sensor protocol."""
     if protocol not in SENSOR_PROTOCOLS:
         raise ValueError(f"protocol: unknown {protocol!r}, expected one of "
                          f"{sorted(SENSOR_PROTOCOLS)}")
