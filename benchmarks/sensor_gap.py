@@ -178,6 +178,8 @@ def sensor_coverage(cfg: Union[str, SynthConfig], places: int,
     from minkunext.data.synth.town import make_town
     if isinstance(cfg, str):
         cfg = PRESETS[cfg]
+    if places < 1:
+        raise ValueError(f"places: expected >= 1, got {places}")
     if match not in ("submap", "pose"):
         raise ValueError(f"match: expected 'submap' or 'pose', got {match!r}")
     say = log or (lambda msg: None)
@@ -336,6 +338,8 @@ def main() -> None:
                          "centred on its nearest pose")
     args = ap.parse_args()
     if args.coverage is not None:
+        if args.coverage < 1:
+            ap.error(f"--coverage: expected a number of places >= 1, got {args.coverage}")
         coverage_main(args)
         return
     if not args.town:

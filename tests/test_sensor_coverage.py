@@ -23,6 +23,8 @@ def test_voxel_shares_of_known_sets(gap):
     assert gap.voxel_shares(a, a) == {"a_in_b": 1.0, "b_in_a": 1.0, "iou": 1.0}
     assert gap.voxel_shares(a, gap.voxel_keys(np.array([[50.0, 0, 0]]), 1.0))["iou"] == 0.0
     assert len(gap.voxel_keys(np.array([[0.1, 0.1, 0.1], [0.9, 0.2, 0.3]]), 0.5)) == 2
+    with pytest.raises(ValueError, match="places: expected >= 1, got 0"):
+        gap.sensor_coverage("tiny", 0)
 
 
 def test_tiny_town_coverage(gap, tmp_path):
