@@ -190,13 +190,18 @@ def main() -> None:
     meta = previous.get("variants", {})  # filled in as the variants are trained
     extra = {"variants": meta, "training_submaps": len(ts), "machine": machine_line(),
              "epochs": args.epochs, "width": args.width, "block_options": block_options}
-    labels = {}
+    def step_config(step: str):
+        opts = scaled_options(step, args.width, base.model_options.get("descriptor_dim"),
+                              base.model_options.get("init"), block_options)
+        return dataclasses.replace(base, model=PREFIX + step, model_options=opts), opts
+
+    # variants an earlier call trained here with this call's recipe join the table
+    labels = {s: s.upper() for s in variants() if s in meta and s.upper() in methods
+              and meta[s].get("config") == config_to_dict(step_config(s)[0])}
     print(f"{len(ts)} training submaps, evaluated on {area.name}; {len(steps)} variants x "
           f"{args.epochs} epochs at width {args.width}")
     for step in dict.fromkeys(steps):  # in the order given (the table is in the paper's)
-        opts = scaled_options(step, args.width, base.model_options.get("descriptor_dim"),
-                              base.model_options.get("init"), block_options)
-        cfg = dataclasses.replace(base, model=PREFIX + step, model_options=opts)
+        cfg, opts = step_config(step)
         labels[step] = label = step.upper()
         if label in methods and meta.get(step, {}).get("config") == config_to_dict(cfg):
             continue
