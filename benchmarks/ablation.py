@@ -64,14 +64,20 @@ def scaled_options(step: str, width: float, descriptor_dim: Optional[int],
 
 
 def parse_block_options(items: Sequence[str]) -> Dict:
-    """``KEY=VALUE`` strings (values read as YAML) into a dict; ValueError naming a bad one."""
+    """``KEY=VALUE`` strings (values read as YAML, as ``--set`` reads them) into a dict;
+    ValueError naming a bad one."""
     import yaml
+    from minkunext.training.config import yaml_load
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise ValueError(f"--block-option: expected KEY=VALUE, got {item!r}")
-        out[key.strip()] = yaml.safe_load(value)
+        try:
+            out[key.strip()] = yaml_load(value)
+        except yaml.YAMLError as e:
+            raise ValueError(f"--block-option {item!r}: value is not valid YAML "
+                             f"({' '.join(str(e).split())})") from None
     return out
 
 
@@ -190,6 +196,7 @@ def main() -> None:
     meta = previous.get("variants", {})  # filled in as the variants are trained
     extra = {"variants": meta, "training_submaps": len(ts), "machine": machine_line(),
              "epochs": args.epochs, "width": args.width, "block_options": block_options}
+
     def step_config(step: str):
         opts = scaled_options(step, args.width, base.model_options.get("descriptor_dim"),
                               base.model_options.get("init"), block_options)

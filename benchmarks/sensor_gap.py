@@ -105,14 +105,11 @@ class RunSubmaps:
     def centres(self, spacing: float) -> List[Tuple[float, int]]:
         """(distance along the run, middle scan) of the submaps the builder centres every
         ``spacing`` m (a centre whose middle scan an earlier one took: left out, as it does)."""
-        from minkunext.data.submaps import submap_centres
+        from minkunext.data.submaps import centre_scans, submap_centres
         out, seen = [], set()
         for c in submap_centres(self.dist, self.cfg.length, spacing):
-            members = np.nonzero(np.abs(self.dist - c) <= self.cfg.length / 2)[0]
-            if len(members) == 0:
-                continue
-            mid = int(members[np.argmin(np.abs(self.dist[members] - c))])
-            if mid not in seen:
+            members, mid = centre_scans(self.dist, c, self.cfg.length)
+            if len(members) and mid not in seen:
                 seen.add(mid)
                 out.append((float(c), mid))
         return out
@@ -121,22 +118,20 @@ class RunSubmaps:
         """The submap centred ``centre`` m along the run at scan ``mid``: its world-frame points
         after crop and ground removal (before the frame's resampling), and the normalised submap
         the generator writes from them (None where it skips the submap)."""
-        from minkunext.data.preprocess import ground_mask
-        from minkunext.data.submaps import _accumulate
+        from minkunext.data.submaps import _accumulate, centre_scans
         from minkunext.data.synth.generate import PREVOXEL, submap_options
         opts = submap_options(self.cfg, self.frame, self.cfg.test_spacing)
-        members = np.nonzero(np.abs(self.dist - centre) <= self.cfg.length / 2)[0]
+        members, _ = centre_scans(self.dist, centre, self.cfg.length)
         origin = self.world[mid, :3, 3]
         local = _accumulate(self.scans, members, {}, self.world, origin, opts, True, PREVOXEL)
-        try:
-            written = self.frame.apply(local)
+        try:  # an empty cloud, or nothing within the crop: nothing kept, nothing written
+            xyz = self.frame.select(local)
         except ValueError:
+            return np.empty((0, 3)), None
+        try:
+            written = self.frame.scale_to_unit(xyz)
+        except ValueError:  # too few points left: the generator skips the submap
             written = None
-        xyz = local
-        if self.frame.crop is not None and len(xyz):
-            xyz = xyz[np.all(np.abs(xyz[:, :2]) <= self.frame.crop, axis=1)]
-        if self.frame.remove_ground and len(xyz):
-            xyz = xyz[~ground_mask(xyz, self.frame.ground_band, self.frame.seed)]
         return xyz + origin, written
 
     def xy(self, mid: int) -> np.ndarray:

@@ -6,6 +6,7 @@ from scripts import load_script
 
 from minkunext.training.config import PRESETS
 
+
 @pytest.fixture(scope="module")
 def ablation():
     return load_script("benchmarks/ablation.py")
@@ -33,6 +34,8 @@ def test_the_final_step_at_quarter_width_is_the_demo_network(ablation):
                                                                            "norm": "batch"}
     with pytest.raises(ValueError, match="KEY=VALUE"):
         ablation.parse_block_options(["norm"])
+    with pytest.raises(ValueError, match=r"--block-option 'norm=\[layer': value is not valid YAML"):
+        ablation.parse_block_options(["norm=[layer"])
 
 
 def test_table_and_verdicts_from_paired_differences(ablation):

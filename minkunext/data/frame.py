@@ -69,6 +69,11 @@ class SubmapFrame:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Metric points [N, 3+] -> float64 [num_points, 3] submap in [-1, 1], zero mean."""
+        return self.scale_to_unit(self.select(points))
+
+    def select(self, points: np.ndarray) -> np.ndarray:
+        """The metric points [N, 3+] a submap is made of: xyz within the crop, ground removed
+        (before the resampling and scaling of :meth:`scale_to_unit`)."""
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] < 3:
             raise ValueError(f"points: expected shape [N, 3+], got {pts.shape}")
@@ -87,6 +92,10 @@ class SubmapFrame:
                                  "is the sensor / place; centre the cloud or use crop=None)")
         if self.remove_ground:
             xyz = xyz[~ground_mask(xyz, self.ground_band, self.seed)]
+        return xyz
+
+    def scale_to_unit(self, xyz: np.ndarray) -> np.ndarray:
+        """Selected metric points (:meth:`select`) -> the [num_points, 3] submap in [-1, 1]."""
         s = self.metres_per_unit
         if s is None:
             return normalise(voxel_downsample_exact(xyz, self.num_points, self.seed))

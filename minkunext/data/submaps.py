@@ -8,7 +8,7 @@ import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -59,6 +59,15 @@ def trajectory_distance(positions: np.ndarray) -> np.ndarray:
     """Cumulative distance travelled at every pose [N]."""
     steps = np.linalg.norm(np.diff(positions[:, :2], axis=0), axis=1)
     return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def centre_scans(distance: np.ndarray, centre: float, length: float) -> Tuple[np.ndarray, int]:
+    """The scans of the submap centred ``centre`` m along the run (within ``length / 2`` of it)
+    and its middle scan, the one nearest the centre (-1 when there is none)."""
+    members = np.nonzero(np.abs(distance - centre) <= length / 2)[0]
+    if len(members) == 0:
+        return members, -1
+    return members, int(members[np.argmin(np.abs(distance[members] - centre))])
 
 
 def submap_centres(distance: np.ndarray, length: float, spacing: float) -> np.ndarray:
@@ -147,11 +156,10 @@ def build_submaps(scans: Sequence[ScanSource], poses: np.ndarray, out_root: Path
         from tqdm import tqdm
         it = tqdm(centres, desc=f"submaps {run_dir}", unit="submap")
     for c in it:
-        members = np.nonzero(np.abs(dist - c) <= options.length / 2)[0]
+        members, mid = centre_scans(dist, c, options.length)
         if len(members) == 0:
             log.warning("no scan within %.1f m of the submap centre at %.1f m", options.length / 2, c)
             continue
-        mid = int(members[np.argmin(np.abs(dist[members] - c))])
         stamp = stamps[mid]
         if stamp in emitted:  # a gap in the trajectory: two centres share their nearest scan
             continue
