@@ -280,21 +280,19 @@ def coverage_table(rows: List[dict], voxels: Sequence[float]) -> List[str]:
     return out
 
 
-def occupancy_recall_by_sensor(town: Path, area, describe=None) -> Dict[Tuple[str, str], float]:
-    """AR@1 of the coarse occupancy descriptor (or ``describe(cloud)``) for every (database
-    sensor, query sensor): the evaluation sets of every test run are built and described once;
-    for each pair of sensors the true neighbours of the other pairs of runs are dropped, so the
-    protocol skips them."""
+def occupancy_recall_by_sensor(town: Path, area, describe=None) -> Dict[Tuple[str, str], dict]:
+    """Recall of the coarse occupancy descriptor (or ``describe(cloud)``) for every (database
+    sensor, query sensor) (:func:`minkunext.evaluation.sensors.recall_by_sensor`): the
+    evaluation sets of every test run are built and described once."""
     from dataclasses import replace
 
     from minkunext.data.pnv import build_evaluation_sets, read_submap
     from minkunext.data.pnv.layout import list_runs
     from minkunext.data.pnv.sensors import run_sensors
     from minkunext.evaluation.difficulty import occupancy_descriptor
-    from minkunext.evaluation.recall import evaluate_descriptors
+    from minkunext.evaluation.sensors import recall_by_sensor
     sensor_of = run_sensors(area)
     runs = list_runs(town, area, area.test_runs)
-    sensors = [sensor_of.get(r) for r in runs]
     db, q = build_evaluation_sets(town, replace(area, test_runs=tuple(runs)))
     desc: Dict[str, np.ndarray] = {}
 
@@ -304,17 +302,11 @@ def occupancy_recall_by_sensor(town: Path, area, describe=None) -> Dict[Tuple[st
             desc[p] = (describe or occupancy_descriptor)(read_submap(town / p,
                                                                      area.points_per_submap))
         return desc[p]
-    dd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in db]
-    qd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), -1) for s in q]
-    out = {}
-    for db_sensor in sorted({s for s in sensors if s}):
-        for q_sensor in sorted({s for s in sensors if s}):
-            kept = [{k: {key: (v if not isinstance(key, int) or (
-                         sensors[j] == q_sensor and sensors[key] == db_sensor) else [])
-                         for key, v in entry.items()} for k, entry in qs.items()}
-                    for j, qs in enumerate(q)]
-            out[(db_sensor, q_sensor)] = float(evaluate_descriptors(db, kept, dd, qd)["ar@1"])
-    return out
+    dd = [[d(s[k]) for k in sorted(s)] for s in db]
+    dim = len(next(x for s in dd for x in s))
+    dd = [np.array(s).reshape(len(s), dim) for s in dd]
+    qd = [np.array([d(s[k]) for k in sorted(s)]).reshape(len(s), dim) for s in q]
+    return recall_by_sensor(db, q, dd, qd, [sensor_of.get(r) for r in runs])
 
 
 def main() -> None:
@@ -380,8 +372,8 @@ def main() -> None:
     sep_z = separability(*z)
     print(f"sensor told from the height spread (std_z) alone: {sep_z * 100:.1f} % correct")
     recall = {}
-    for (a, b), ar1 in occupancy_recall_by_sensor(town, area).items():
-        recall[f"db {a} / queries {b}"] = ar1
+    for (a, b), r in occupancy_recall_by_sensor(town, area).items():
+        recall[f"db {a} / queries {b}"] = ar1 = float(r["ar@1"])
         print(f"occupancy grid AR@1, database {a}, queries {b}: {ar1:.1f} %")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine_line(), "stats": stats,

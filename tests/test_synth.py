@@ -178,6 +178,81 @@ def test_cli_sensor_selection(mixed, tiny, capsys):
     assert "--sensor: selects the runs of --areas" in capsys.readouterr().err
 
 
+def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
+    """Each (database sensor, query sensor) of the mixed town: the same-sensor pairs equal the
+    protocol on that sensor's runs alone; the CLI writes one row per pair."""
+    import json
+
+    from minkunext.cli import main
+    from minkunext.data.pnv.sensors import sensor_area
+    from minkunext.evaluation.benchmark import evaluate_area, evaluate_area_by_sensor
+    from minkunext.models import create_model
+    root, _ = mixed
+    area = load_area(root / "synth" / "area.json")
+    import torch
+    torch.manual_seed(0)
+    model = create_model("minkloc3d").eval()
+    got = evaluate_area_by_sensor(model, root, area, progress=False)
+    assert sorted(got) == [f"synth: database {a}, queries {b}" for a, b in (
+        ("pushbroom", "pushbroom"), ("pushbroom", "spinning"), ("spinning", "pushbroom"),
+        ("spinning", "spinning"))]
+    for s in ("spinning", "pushbroom"):
+        alone = evaluate_area(model, root, sensor_area(area, s), progress=False)
+        mine = got[f"synth: database {s}, queries {s}"]
+        assert mine["recall_at_n"] == alone["recall_at_n"] and mine["sensors"] == [s, s]
+        assert sorted(mine["hits"]["queries"]) == sorted(alone["hits"]["queries"])
+    across = got["synth: database pushbroom, queries spinning"]["hits"]["queries"]
+    assert across and {p.split("/")[1] for p in across} <= {"run_00", "run_01"}  # spinning
+    out = root / "res_by_sensor"
+    assert main(["evaluate", "--root", str(root), "--areas", str(root / "synth" / "area.json"),
+                 "--model", "minkloc3d", "--allow-untrained", "--by-sensor", "--bootstrap", "50",
+                 "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert "mean" not in res and len(res["synth: database pushbroom, queries spinning"]
+                                      ["ar@1_ci"]) == 2
+    assert "database pushbroom, queries spinning" in (out / "results.md").read_text()
+    troot, _ = tiny
+    capsys.readouterr()
+    assert main(["evaluate", "--root", str(troot), "--areas", "oxford", "--by-sensor"]) == 2
+    assert "records no sensor per run" in capsys.readouterr().err
+    assert main(["evaluate", "--root", str(root), "--areas", str(root / "synth" / "area.json"),
+                 "--by-sensor", "--sensor", "spinning"]) == 2
+    assert "give it or --sensor, not both" in capsys.readouterr().err
+
+
+def test_sensor_pairs_benchmark(mixed, monkeypatch, capsys):
+    """benchmarks/sensor_pairs.py on the mixed town: one folder per sensor pair, the model
+    beside the occupancy grid with the paired difference; a second call keeps both."""
+    import json
+    import sys
+
+    import torch
+
+    from minkunext.models import create_model
+    from minkunext.models.checkpoint import save_checkpoint
+    from scripts import load_script
+    bench = load_script("benchmarks/sensor_pairs.py")
+    root, _ = mixed
+    torch.manual_seed(0)
+    save_checkpoint(create_model("minkloc3d").eval(), root / "untrained.pth")
+    argv = ["sensor_pairs.py", "--town", str(root), "--model", f"u={root / 'untrained.pth'}"]
+    monkeypatch.setattr(sys, "argv", argv)
+    bench.main()
+    out = root / "sensor-pairs"
+    res = json.loads((out / "pushbroom-db_spinning-queries" / "results.json").read_text())
+    assert sorted(res["methods"]) == ["occupancy grid (training-free)", "u"]
+    assert [(p["a"], p["b"]) for p in res["paired"]] == [("occupancy grid (training-free)", "u")]
+    summary = (out / "summary.md").read_text()
+    assert "| db pushbroom / q spinning |" in summary and summary.count("\n| u |") == 1
+    capsys.readouterr()
+    bench.main()  # nothing evaluated again
+    assert "u: kept from" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"--model: expected LABEL=CHECKPOINT, got 'x'"):
+        bench.parse_models(["x"])
+    with pytest.raises(ValueError, match=r"--model v: no checkpoint file"):
+        bench.parse_models([f"v={root / 'nothing.pth'}"])
+
+
 def test_moving_objects_move_along_streets_at_their_speed():
     from minkunext.data.synth.town import moving_objects
     town = make_town(1, 2)

@@ -14,6 +14,13 @@ def run(args: argparse.Namespace) -> int:
     from ..evaluation.report import results_markdown, write_results
     check_bootstrap(args.bootstrap)
     areas = args.areas
+    if args.sensor and args.by_sensor:
+        raise ValueError("--by-sensor: evaluates every pair of sensors; give it or --sensor, "
+                         "not both")
+    if args.by_sensor:  # refused before the model loads
+        from ..data.pnv.sensors import require_sensors
+        for a in areas:
+            require_sensors(a)
     if args.sensor:  # only the test runs of one sensor (refused where an area has none)
         from ..data.pnv import get_area
         from ..data.pnv.sensors import sensor_area
@@ -22,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
     setup_device(args)
     model, ckpt = load_model(args)
     results = evaluate(model, args.root, areas=areas, batch_size=args.batch_size,
-                       device=args.device, skip_bad=args.skip_bad, precision=args.precision)
+                       device=args.device, skip_bad=args.skip_bad, precision=args.precision,
+                       by_sensor=args.by_sensor)
     results = with_intervals(results, args.bootstrap)
     made_by = method_provenance(model, checkpoint=ckpt)
     label = made_by["method"]  # e.g. "minkunext (model.pth)", "scan_context (training-free)"
@@ -56,4 +64,7 @@ def register(sub) -> None:
                    help="resamples of the queries for the 95 %% intervals (default 1000)")
     _args.sensor_arg(p, "evaluate only the test runs of this sensor (areas recording a sensor "
                      "per run, e.g. the 'bench' town; cross-sensor: train --sensor pushbroom)")
+    p.add_argument("--by-sensor", action="store_true",
+                   help="one table row per (database sensor, query sensor) of each area's test "
+                        "runs: how well one sensor's submaps retrieve another's")
     p.set_defaults(func=run)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -10,8 +11,10 @@ from torch import nn
 
 from ..contract import check_frame, contract_of, recorded_frame, resolve_cell_size
 from ..data.pnv import Area, build_evaluation_sets, get_area, list_runs, read_submaps
+from ..data.pnv.sensors import require_sensors
 from ..embedding import embed_clouds
 from .recall import evaluate_descriptors
+from .sensors import pair_name, recall_by_sensor
 
 log = logging.getLogger(__name__)
 
@@ -39,14 +42,12 @@ def _drop_entries(database_sets, query_sets, bad: set):
     return new_db, new_q
 
 
-def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, device=None,
-                  skip_bad: bool = False, quantization_size: Optional[float] = None,
-                  progress: bool = True, precision: str = "fp32") -> dict:
-    """Recall figures of one area; with ``skip_bad`` unreadable submaps are skipped and listed;
-    ``quantization_size``: the model's contract's unless given (a contradiction is refused);
-    submaps whose build records name another frame than the model's contract are refused
-    before any embedding; ``precision``: of the embedding (see
-    :func:`minkunext.embedding.embed_clouds`)."""
+def embed_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, device=None,
+               skip_bad: bool = False, quantization_size: Optional[float] = None,
+               progress: bool = True, precision: str = "fp32") -> dict:
+    """The evaluation sets of one area and their descriptors (``database_sets``,
+    ``query_sets``, ``database_descriptors``, ``query_descriptors``, ``skipped``,
+    ``num_submaps``), each submap embedded once; the arguments as :func:`evaluate_area`'s."""
     area = get_area(area)
     root = Path(benchmark_root)
     quantization_size = resolve_cell_size(model, quantization_size)
@@ -65,23 +66,74 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
                         precision=precision)
     row = {p: i for i, p in enumerate(good)}
     dim = desc.shape[1]
-    db_desc = [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(len(d), dim) for d in db_sets]
-    q_desc = [desc[[row[q[k]["query"]] for k in sorted(q)]].reshape(len(q), dim) for q in q_sets]
-    hook = getattr(model, "retrieval_search", None)  # re-rank hook (e.g. Scan Context's)
-    search = {} if hook is None else {  # with its own distances, for the open-set figures
+    return {"database_sets": db_sets, "query_sets": q_sets,
+            "database_descriptors": [desc[[row[d[k]["query"]] for k in sorted(d)]].reshape(
+                len(d), dim) for d in db_sets],
+            "query_descriptors": [desc[[row[q[k]["query"]] for k in sorted(q)]].reshape(
+                len(q), dim) for q in q_sets],
+            "skipped": skipped, "num_submaps": len(good)}
+
+
+def _search(model: nn.Module) -> dict:
+    """The model's own re-ranking search (e.g. Scan Context's), with its distances."""
+    hook = getattr(model, "retrieval_search", None)
+    return {} if hook is None else {
         "search": lambda db, q, k: hook(db, q, k, return_distances=True)}
-    result = evaluate_descriptors(db_sets, q_sets, db_desc, q_desc, **search)
+
+
+def _describe(result: dict, root: Path, area: Area, embedded: dict) -> dict:
     result["area"] = area.name
     result["eval_radius"] = float(area.eval_radius)  # true neighbours: within this (metres)
-    result["skipped"] = skipped
-    result["num_submaps"] = len(good)
+    result["skipped"] = embedded["skipped"]
+    result["num_submaps"] = embedded["num_submaps"]
     result.update(run_coverage(root, area))
+    return result
+
+
+def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, device=None,
+                  skip_bad: bool = False, quantization_size: Optional[float] = None,
+                  progress: bool = True, precision: str = "fp32") -> dict:
+    """Recall figures of one area; with ``skip_bad`` unreadable submaps are skipped and listed;
+    ``quantization_size``: the model's contract's unless given (a contradiction is refused);
+    submaps whose build records name another frame than the model's contract are refused
+    before any embedding; ``precision``: of the embedding (see
+    :func:`minkunext.embedding.embed_clouds`)."""
+    area = get_area(area)
+    root = Path(benchmark_root)
+    e = embed_area(model, root, area, batch_size, device, skip_bad, quantization_size, progress,
+                   precision)
+    result = _describe(evaluate_descriptors(e["database_sets"], e["query_sets"],
+                                            e["database_descriptors"], e["query_descriptors"],
+                                            **_search(model)), root, area, e)
     if result["missing_runs"]:
         log.warning("%s: only %d of the protocol's %d test runs are under %s (missing: %s); its "
                     "figures are not comparable with published ones", area.name,
                     result["runs_evaluated"], result["runs_in_protocol"], root,
                     ", ".join(result["missing_runs"]))
     return result
+
+
+def evaluate_area_by_sensor(model: nn.Module, benchmark_root, area, batch_size: int = 16,
+                            device=None, skip_bad: bool = False,
+                            quantization_size: Optional[float] = None, progress: bool = True,
+                            precision: str = "fp32") -> Dict[str, dict]:
+    """Recall figures of one area for every (database sensor, query sensor) of its test runs
+    (keys of :func:`minkunext.evaluation.sensors.pair_name`), each submap embedded once; an
+    area recording no sensor per run is refused by name."""
+    area = get_area(area)
+    root = Path(benchmark_root)
+    runs = list_runs(root, area, area.test_runs)
+    known = require_sensors(area)
+    if not runs:
+        raise FileNotFoundError(f"{root / area.folder}: none of the test runs of {area.name!r}")
+    area = replace(area, test_runs=tuple(runs))  # the order of the sets is the runs'
+    e = embed_area(model, root, area, batch_size, device, skip_bad, quantization_size, progress,
+                   precision)
+    pairs = recall_by_sensor(e["database_sets"], e["query_sets"], e["database_descriptors"],
+                             e["query_descriptors"], [known.get(r) for r in runs],
+                             **_search(model))
+    return {pair_name(area.name, p): {**_describe(r, root, area, e), "sensors": list(p)}
+            for p, r in pairs.items()}
 
 
 def run_coverage(benchmark_root, area: Area) -> dict:
@@ -97,14 +149,22 @@ def evaluate(model: nn.Module, benchmark_root, areas: Sequence[str] = ("oxford",
                                                                          "residential", "business"),
              batch_size: int = 16, device=None, skip_bad: bool = False,
              progress: bool = True, precision: str = "fp32",
-             quantization_size: Optional[float] = None) -> Dict[str, dict]:
+             quantization_size: Optional[float] = None,
+             by_sensor: bool = False) -> Dict[str, dict]:
     """Per-area results and their mean (areas weighted equally) under key ``'mean'``; the cell
-    size and frame are the model's contract's (see :func:`evaluate_area`)."""
+    size and frame are the model's contract's (see :func:`evaluate_area`). ``by_sensor``: one
+    result per area and (database sensor, query sensor) instead, and no mean (see
+    :func:`evaluate_area_by_sensor`)."""
     resolved = [get_area(a) for a in areas]  # an unknown area fails before any embedding
     quantization_size = resolve_cell_size(model, quantization_size)
+    kw = dict(quantization_size=quantization_size, progress=progress, precision=precision)
+    if by_sensor:
+        for area in resolved:  # refused before any embedding
+            require_sensors(area)
+        return {k: r for area in resolved for k, r in evaluate_area_by_sensor(
+            model, benchmark_root, area, batch_size, device, skip_bad, **kw).items()}
     results = {area.name: evaluate_area(model, benchmark_root, area, batch_size, device, skip_bad,
-                                        quantization_size=quantization_size,
-                                        progress=progress, precision=precision)
+                                        **kw)
                for area in resolved}
     results["mean"] = mean_of(results)
     return results
@@ -125,4 +185,5 @@ def mean_of(results: Dict[str, dict]) -> dict:
     return mean
 
 
-__all__: List[str] = ["evaluate", "evaluate_area", "mean_of", "run_coverage"]
+__all__: List[str] = ["embed_area", "evaluate", "evaluate_area", "evaluate_area_by_sensor",
+                      "mean_of", "run_coverage"]

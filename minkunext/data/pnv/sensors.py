@@ -28,6 +28,16 @@ def run_sensors(area: Union[str, Area]) -> Dict[str, str]:
     return {k[len(PREFIX):]: v for k, v in area.extra.items() if k.startswith(PREFIX)}
 
 
+def require_sensors(area: Union[str, Area]) -> Dict[str, str]:
+    """:func:`run_sensors` of an area, refused by name where it records none."""
+    area = get_area(area)
+    known = run_sensors(area)
+    if not known:
+        raise ValueError(f"area {area.name!r} records no sensor per run (no '{PREFIX}<run>' "
+                         "entries in its area.json): nothing to evaluate by sensor")
+    return known
+
+
 def select_runs(area: Union[str, Area], runs: Sequence[str], sensor: Optional[str]) -> List[str]:
     """The runs of ``runs`` recorded by ``sensor`` (None: all of them); refuses a sensor the area
     has no runs of, naming the area and the sensors it has."""
@@ -66,5 +76,5 @@ def protocol_sensors(protocol: str) -> Tuple[Optional[str], str]:
     return SENSOR_PROTOCOLS[protocol]
 
 
-__all__ = ["SENSOR_KINDS", "SENSOR_PROTOCOLS", "run_sensors", "select_runs", "sensor_area",
+__all__ = ["SENSOR_KINDS", "SENSOR_PROTOCOLS", "require_sensors", "run_sensors", "select_runs", "sensor_area",
            "protocol_sensors"]
