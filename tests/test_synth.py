@@ -113,6 +113,10 @@ def test_bench_preset_is_big_enough_to_tell_methods_apart():
     assert synth_area(cfg) == synth_area(cfg)  # deterministic for a seed
 
 
+# a narrow MinkUNeXt (the `tiny` training preset's): evaluation tests in seconds
+TINY_NET = dict(planes=(4, 4, 8, 8, 8, 8, 4, 4), init_dim=4, descriptor_dim=16)
+
+
 @pytest.fixture(scope="module")
 def mixed(tmp_path_factory):
     root = tmp_path_factory.mktemp("mixed")
@@ -190,8 +194,11 @@ def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
     root, _ = mixed
     area = load_area(root / "synth" / "area.json")
     import torch
+
+    from minkunext.models.checkpoint import save_checkpoint
     torch.manual_seed(0)
-    model = create_model("minkloc3d").eval()
+    model = create_model("minkunext", **TINY_NET).eval()
+    save_checkpoint(model, root / "tiny-net.pth")
     got = evaluate_area_by_sensor(model, root, area, progress=False)
     assert sorted(got) == [f"synth: database {a}, queries {b}" for a, b in (
         ("pushbroom", "pushbroom"), ("pushbroom", "spinning"), ("spinning", "pushbroom"),
@@ -205,7 +212,7 @@ def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
     assert across and {p.split("/")[1] for p in across} <= {"run_00", "run_01"}  # spinning
     out = root / "res_by_sensor"
     assert main(["evaluate", "--root", str(root), "--areas", str(root / "synth" / "area.json"),
-                 "--model", "minkloc3d", "--allow-untrained", "--by-sensor", "--bootstrap", "50",
+                 "--checkpoint", str(root / "tiny-net.pth"), "--by-sensor", "--bootstrap", "50",
                  "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert "mean" not in res and len(res["synth: database pushbroom, queries spinning"]
@@ -234,7 +241,7 @@ def test_sensor_pairs_benchmark(mixed, monkeypatch, capsys):
     bench = load_script("benchmarks/sensor_pairs.py")
     root, _ = mixed
     torch.manual_seed(0)
-    save_checkpoint(create_model("minkloc3d").eval(), root / "untrained.pth")
+    save_checkpoint(create_model("minkunext", **TINY_NET).eval(), root / "untrained.pth")
     argv = ["sensor_pairs.py", "--town", str(root), "--model", f"u={root / 'untrained.pth'}"]
     monkeypatch.setattr(sys, "argv", argv)
     bench.main()
