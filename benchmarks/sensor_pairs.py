@@ -78,8 +78,15 @@ def main() -> None:
     from minkunext.models import load_pretrained
     from sensor_gap import occupancy_recall_by_sensor
 
+    from minkunext.data.pnv.sensors import require_sensors
     town = Path(args.town)
     area = find_area(town)
+    if area is None:
+        ap.error(f"--town {town}: no synth/area.json (not a generated town)")
+    try:
+        require_sensors(area)
+    except ValueError as e:
+        ap.error(f"--town {town}: {e}")
     out = town / args.name
     out.mkdir(parents=True, exist_ok=True)
     state = out / "methods.json"

@@ -208,6 +208,14 @@ def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
         mine = got[f"synth: database {s}, queries {s}"]
         assert mine["recall_at_n"] == alone["recall_at_n"] and mine["sensors"] == [s, s]
         assert sorted(mine["hits"]["queries"]) == sorted(alone["hits"]["queries"])
+    # coverage is the protocol's: a named run that is absent is reported in every pair
+    assert {r["missing_runs"] == [] and r["runs_in_protocol"] == 4 for r in got.values()} == {True}
+    from dataclasses import replace
+    named = replace(area, test_runs=("run_00", "run_01", "run_02", "run_03", "run_09"))
+    short = evaluate_area_by_sensor(model, root, named, progress=False)
+    assert sorted(short) == sorted(got)
+    assert {(tuple(r["missing_runs"]), r["runs_in_protocol"]) for r in short.values()} == {
+        (("run_09",), 5)}
     across = got["synth: database pushbroom, queries spinning"]["hits"]["queries"]
     assert across and {p.split("/")[1] for p in across} <= {"run_00", "run_01"}  # spinning
     out = root / "res_by_sensor"
@@ -227,7 +235,7 @@ def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
     assert "give it or --sensor, not both" in capsys.readouterr().err
 
 
-def test_sensor_pairs_benchmark(mixed, monkeypatch, capsys):
+def test_sensor_pairs_benchmark(mixed, monkeypatch, capsys, tmp_path):
     """benchmarks/sensor_pairs.py on the mixed town: one folder per sensor pair, the model
     beside the occupancy grid with the paired difference; a second call keeps both."""
     import json
@@ -254,6 +262,18 @@ def test_sensor_pairs_benchmark(mixed, monkeypatch, capsys):
     capsys.readouterr()
     bench.main()  # nothing evaluated again
     assert "u: kept from" in capsys.readouterr().out
+    # a town recording no sensor per run, and a folder with no town: refused, nothing written
+    doc = json.loads((root / "synth" / "area.json").read_text())
+    doc["extra"] = {k: v for k, v in doc["extra"].items() if not k.startswith("sensor/")}
+    (tmp_path / "synth").mkdir()
+    (tmp_path / "synth" / "area.json").write_text(json.dumps(doc))
+    for town, said in ((tmp_path, "records no sensor per run"),
+                       (tmp_path / "synth", "no synth/area.json")):
+        monkeypatch.setattr(sys, "argv", ["sensor_pairs.py", "--town", str(town)])
+        with pytest.raises(SystemExit):
+            bench.main()
+        assert said in capsys.readouterr().err
+        assert not (town / "sensor-pairs").exists()
     with pytest.raises(ValueError, match=r"--model: expected LABEL=CHECKPOINT, got 'x'"):
         bench.parse_models(["x"])
     with pytest.raises(ValueError, match=r"--model v: no checkpoint file"):

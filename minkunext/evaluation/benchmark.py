@@ -82,12 +82,22 @@ def _search(model: nn.Module) -> dict:
 
 
 def _describe(result: dict, root: Path, area: Area, embedded: dict) -> dict:
+    """``result`` with the area's facts added: its name, radius, skipped files, submaps and
+    run coverage (of ``area``'s own test runs)."""
     result["area"] = area.name
     result["eval_radius"] = float(area.eval_radius)  # true neighbours: within this (metres)
     result["skipped"] = embedded["skipped"]
     result["num_submaps"] = embedded["num_submaps"]
     result.update(run_coverage(root, area))
     return result
+
+
+def _warn_missing_runs(result: dict, root: Path) -> None:
+    if result["missing_runs"]:
+        log.warning("%s: only %d of the protocol's %d test runs are under %s (missing: %s); its "
+                    "figures are not comparable with published ones", result["area"],
+                    result["runs_evaluated"], result["runs_in_protocol"], root,
+                    ", ".join(result["missing_runs"]))
 
 
 def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, device=None,
@@ -105,11 +115,7 @@ def evaluate_area(model: nn.Module, benchmark_root, area, batch_size: int = 16, 
     result = _describe(evaluate_descriptors(e["database_sets"], e["query_sets"],
                                             e["database_descriptors"], e["query_descriptors"],
                                             **_search(model)), root, area, e)
-    if result["missing_runs"]:
-        log.warning("%s: only %d of the protocol's %d test runs are under %s (missing: %s); its "
-                    "figures are not comparable with published ones", area.name,
-                    result["runs_evaluated"], result["runs_in_protocol"], root,
-                    ", ".join(result["missing_runs"]))
+    _warn_missing_runs(result, root)
     return result
 
 
@@ -126,14 +132,17 @@ def evaluate_area_by_sensor(model: nn.Module, benchmark_root, area, batch_size: 
     known = require_sensors(area)
     if not runs:
         raise FileNotFoundError(f"{root / area.folder}: none of the test runs of {area.name!r}")
-    area = replace(area, test_runs=tuple(runs))  # the order of the sets is the runs'
-    e = embed_area(model, root, area, batch_size, device, skip_bad, quantization_size, progress,
-                   precision)
+    present = replace(area, test_runs=tuple(runs))  # the order of the sets is the runs'
+    e = embed_area(model, root, present, batch_size, device, skip_bad, quantization_size,
+                   progress, precision)
     pairs = recall_by_sensor(e["database_sets"], e["query_sets"], e["database_descriptors"],
                              e["query_descriptors"], [known.get(r) for r in runs],
                              **_search(model))
-    return {pair_name(area.name, p): {**_describe(r, root, area, e), "sensors": list(p)}
-            for p, r in pairs.items()}
+    out = {pair_name(area.name, p): {**_describe(r, root, area, e), "sensors": list(p)}
+           for p, r in pairs.items()}
+    if out:  # coverage of the protocol's runs, not of the ones found
+        _warn_missing_runs(next(iter(out.values())), root)
+    return out
 
 
 def run_coverage(benchmark_root, area: Area) -> dict:
