@@ -9,7 +9,7 @@ command again to go on (trained epochs and evaluated points are kept).
 
 Run: python benchmarks/learning_curve.py --town BENCH [--preset bench] [--protocol same-sensor]
      [--models MinkUNeXt MinkLoc3Dv2] [--epochs 2 6 12 24] [--config demo] [--set k=v ...]
-     [--set-minkloc3dv2 k=v ...] [--name NAME]
+     [--set-minkloc3dv2 k=v ...] [--train-submaps N] [--name NAME]
      -> TOWN/NAME (default curve[-PROTOCOL])/results.{md,json}, curve.png, one training
         folder per model
 """
@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
@@ -60,10 +61,15 @@ def main() -> None:
     ap.add_argument("--config", default="demo", help="training preset or YAML (every model)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     ap.add_argument("--set-minkloc3dv2", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--train-submaps", type=int, metavar="N",
+                    help="train on N of the training submaps (a seeded random choice, the same "
+                    "for every call): a size-matched control of a smaller training set")
     ap.add_argument("--name", help="output folder under the town")
     args = ap.parse_args()
     if any(e < 1 for e in args.epochs):
         ap.error("--epochs: every budget must be >= 1")
+    if args.train_submaps is not None and args.train_submaps < 2:
+        ap.error("--train-submaps: expected at least 2")
 
     from minkunext.atomic import atomic_write_bytes
     from minkunext.evaluation.difficulty import difficulty_report
@@ -71,13 +77,25 @@ def main() -> None:
     from minkunext.training.config import config_to_dict, load_config
 
     town, ts, area = open_protocol(args.town, args.preset, args.seed, args.protocol)
+    all_submaps = len(ts)
+    if args.train_submaps is not None:
+        if args.train_submaps > len(ts):
+            ap.error(f"--train-submaps: {args.train_submaps} asked, the training set has "
+                     f"{len(ts)}")
+        keep = np.random.default_rng(0).choice(len(ts), args.train_submaps, replace=False)
+        ts = ts.subset(np.sort(keep))
     out = town / (args.name or ("curve" + (f"-{args.protocol}" if args.protocol else "")))
     out.mkdir(parents=True, exist_ok=True)
     state_file = out / "points.json"
     points = json.loads(state_file.read_text()) if state_file.is_file() else []
-    methods = json.loads((out / "results.json").read_text())["methods"] \
+    before = json.loads((out / "results.json").read_text()) \
         if (out / "results.json").is_file() else {}
-    print(f"{len(ts)} training submaps, evaluated on {area.name}; budgets {args.epochs} epochs")
+    methods = before.get("methods", {})
+    had = before.get("training_submaps")
+    if had is not None and had != len(ts):
+        ap.error(f"{out}: its runs trained on {had} submaps, this call on {len(ts)} "
+                 "(--train-submaps); choose another --name")
+    print(f"{len(ts)} training submaps (of {all_submaps}), evaluated on {area.name}; budgets {args.epochs} epochs")
     base_sets = ["val_every=0", "time_budget_s=null"] + list(args.set)
     configs = {}  # each model's config (a budget changes only its epochs)
     for name in args.models:
@@ -87,7 +105,8 @@ def main() -> None:
         configs[name] = dataclasses.replace(own, model=model_name, model_options=(
             own.model_options if options is None else options))
     budgets = sorted(set(args.epochs))
-    extra = {"training_submaps": len(ts), "machine": machine_line(), "budgets": budgets,
+    extra = {"training_submaps": len(ts), "of_training_submaps": all_submaps,
+             "machine": machine_line(), "budgets": budgets,
              "configs": {n: config_to_dict(dataclasses.replace(c, epochs=budgets[-1]))
                          for n, c in configs.items()}}
     for budget in budgets:  # every model at a budget before the next budget

@@ -70,8 +70,11 @@ def run_demo(out: PathLike = "minkunext-demo", preset: str = "demo", seed: int =
     ``out/results/`` (results.md, results.json, recall.png, matches.png; ``argv``: the command
     line their provenance records, default this process's). Returns
     ``{"status": "completed" | "interrupted", "methods": ..., "files": ...}``."""
+    import dataclasses
+
     import torch
 
+    from .contract import contract_of
     from .data.pnv import build_evaluation_sets
     from .data.pnv.tuples import area_training_tuples
     from .evaluation.benchmark import evaluate_area
@@ -99,6 +102,11 @@ def run_demo(out: PathLike = "minkunext-demo", preset: str = "demo", seed: int =
     trained = load_pretrained(checkpoint)
     torch.manual_seed(cfg.seed)
     untrained = create_model(cfg.model, **cfg.model_options)
+    # the same cell size and frame as the trained network (a config's --set quantization_size
+    # too): the untrained baseline differs from it by its weights alone
+    untrained.contract = dataclasses.replace(
+        contract_of(trained), data_fingerprint=None, protocol=None, assumed=(),
+        source="the trained model's cell and frame, untrained weights")
     say("[4/4] evaluating (PointNetVLAD protocol, 25 m) ...")
     trained_name = f"{cfg.model} trained ({config} preset)"
     methods: Dict[str, dict] = {}

@@ -51,11 +51,18 @@ def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path):
     pytest.importorskip("embreex")
     from minkunext.demo import run_demo
     lines = []
-    r = run_demo(tmp_path, preset="tiny", seed=0, config="tiny", say=lines.append)
+    cell = ["quantization_size=0.02"]  # not the default: both networks must use it
+    r = run_demo(tmp_path, preset="tiny", seed=0, config="tiny", overrides=cell,
+                 say=lines.append)
     assert r["status"] == "completed"
     res = json.loads((tmp_path / "results" / "results.json").read_text())
     names = list(res["methods"])
     assert len(names) == 4 and any("trained" in n and "untrained" not in n for n in names)
+    made_by = res["provenance"]["methods"]
+    nets = [n for n in names if n.lower().startswith("minkunext")]  # trained, untrained
+    assert len(nets) == 2
+    for n in nets:
+        assert made_by[n]["contract"]["quantization_size"] == 0.02, n
     for m in res["methods"].values():
         assert m["ar@1"] == pytest.approx(m["recall_at_n"][0])
         assert len(m["recall_at_n"]) == 25
@@ -67,7 +74,8 @@ def test_demo_runs_end_to_end_and_reuses_its_work(tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "train" / "model.pth").is_file()
     again = []
-    r2 = run_demo(tmp_path, preset="tiny", seed=0, config="tiny", say=again.append)
+    r2 = run_demo(tmp_path, preset="tiny", seed=0, config="tiny", overrides=cell,
+                  say=again.append)
     assert any("using the town already generated" in s for s in again)
     assert any("using the model already trained" in s for s in again)
     assert r2["methods"][trained]["ar@1"] == r["methods"][trained]["ar@1"]

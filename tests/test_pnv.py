@@ -165,6 +165,17 @@ def test_toy_area_sets_and_tuples(tmp_path):
         d = np.hypot(*(ts.positions - ts.positions[i]).T)
         assert sorted(ts.positives(i)) == sorted(set(np.nonzero(d <= 10)[0]) - {i})
         assert sorted(ts.non_negatives(i)) == sorted(np.nonzero(d <= 50)[0])
+    keep = np.random.default_rng(1).permutation(len(ts))[: len(ts) // 2]
+    sub = ts.subset(keep)  # the same tuples, computed again on the kept submaps alone
+    assert sub.paths == [ts.paths[i] for i in keep]
+    for j in range(len(sub)):
+        d = np.hypot(*(sub.positions - sub.positions[j]).T)
+        assert list(sub.positives(j)) == sorted(set(np.nonzero(d <= 10)[0]) - {j})
+        assert list(sub.non_negatives(j)) == list(np.nonzero(d <= 50)[0])
+    with pytest.raises(ValueError, match="repeated"):
+        ts.subset([0, 0])
+    with pytest.raises(ValueError, match="indices must lie"):
+        ts.subset([len(ts)])
     ts.save(tmp_path / "t.npz")
     again = TrainingSet.load(tmp_path / "t.npz")
     assert again.paths == ts.paths and np.array_equal(again.pos_indices, ts.pos_indices)

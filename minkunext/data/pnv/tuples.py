@@ -90,6 +90,27 @@ class TrainingSet:
         except (KeyError, ValueError, OSError) as e:
             raise ValueError(f"{path}: not a minkunext training-tuple file ({e})") from None
 
+    def subset(self, keep: Sequence[int]) -> "TrainingSet":
+        """The submaps ``keep`` (indices, in the given order) with their positives and
+        non-negatives among them, renumbered."""
+        keep = np.asarray(keep, np.int64).reshape(-1)
+        if len(np.unique(keep)) != len(keep):
+            raise ValueError("keep: repeated submap indices")
+        if len(keep) and (keep.min() < 0 or keep.max() >= len(self)):
+            raise ValueError(f"keep: indices must lie in [0, {len(self)}), got "
+                             f"[{keep.min()}, {keep.max()}]")
+        new = np.full(len(self), -1, np.int64)
+        new[keep] = np.arange(len(keep))
+
+        def remap(ids: np.ndarray) -> np.ndarray:
+            ids = new[ids]
+            return np.sort(ids[ids >= 0])
+
+        return TrainingSet.from_lists(
+            [self.paths[i] for i in keep], [self.timestamps[i] for i in keep],
+            self.positions[keep].reshape(-1, 2), [remap(self.positives(i)) for i in keep],
+            [remap(self.non_negatives(i)) for i in keep])
+
     @classmethod
     def from_lists(cls, paths, timestamps, positions, positives, non_negatives) -> "TrainingSet":
         pi, px = _csr(positives)
