@@ -43,6 +43,7 @@ def test_only_the_pairs_of_the_two_sensors_count():
                                                   for j, r in enumerate((0, 2))],
                                  [desc[0], desc[2]], [desc[0], desc[2]])
     assert got[("a", "a")]["recall_at_n"] == alone["recall_at_n"]
+    assert got[("a", "a")]["hits"] == alone["hits"]  # runs numbered as alone: pairable
     assert len(got[("a", "a")]["hits"]["rank"]) == 2 * PLACES
     assert len(got[("a", "b")]["hits"]["rank"]) == 2 * PLACES  # run 1's queries vs runs 0, 2
     # all runs together mix the two: neither 0 nor 100

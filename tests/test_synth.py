@@ -72,7 +72,8 @@ def test_overlap_score_identity(rng):
 
 @pytest.mark.slow
 def test_demo_preset_is_hard_but_learnable(tmp_path):
-    stats = generate_town(tmp_path, "demo", progress=False, runs=3)  # its town, 3 of 5 runs
+    # its town, 3 of 5 runs; training submaps every 20 m instead of 2.5 (unused here)
+    stats = generate_town(tmp_path, "demo", progress=False, runs=3, train_spacing=20.0)
     area = stats["area"]
     rep = difficulty_report(tmp_path, area)
     assert rep["occupancy_ar@1"] < 80.0  # a trivial descriptor is far from solving it
@@ -190,6 +191,7 @@ def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
     from minkunext.cli import main
     from minkunext.data.pnv.sensors import sensor_area
     from minkunext.evaluation.benchmark import evaluate_area, evaluate_area_by_sensor
+    from minkunext.evaluation.bootstrap import query_set_fingerprint
     from minkunext.models import create_model
     root, _ = mixed
     area = load_area(root / "synth" / "area.json")
@@ -207,7 +209,9 @@ def test_evaluation_by_sensor_pair(mixed, tiny, capsys):
         alone = evaluate_area(model, root, sensor_area(area, s), progress=False)
         mine = got[f"synth: database {s}, queries {s}"]
         assert mine["recall_at_n"] == alone["recall_at_n"] and mine["sensors"] == [s, s]
-        assert sorted(mine["hits"]["queries"]) == sorted(alone["hits"]["queries"])
+        # the same hit table, run numbering included: the two results can be paired
+        assert mine["hits"] == alone["hits"]
+        assert query_set_fingerprint(mine["hits"]) == query_set_fingerprint(alone["hits"])
     # coverage is the protocol's: a named run that is absent is reported in every pair
     assert {r["missing_runs"] == [] and r["runs_in_protocol"] == 4 for r in got.values()} == {True}
     from dataclasses import replace

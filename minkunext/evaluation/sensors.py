@@ -40,6 +40,15 @@ def sensor_pair_queries(query_sets: Sequence[Dict[int, dict]], sensors: Sequence
     return out
 
 
+def _restrict(query_sets: Sequence[Dict[int, dict]], runs: Sequence[int]) -> List[Dict[int, dict]]:
+    """The query sets of ``runs`` alone, their run keys renumbered to positions in ``runs``
+    (keys of other runs dropped)."""
+    pos = {r: n for n, r in enumerate(runs)}
+    return [{k: {(pos[key] if isinstance(key, int) else key): v for key, v in entry.items()
+                 if not isinstance(key, int) or key in pos}
+             for k, entry in query_sets[r].items()} for r in runs]
+
+
 def recall_by_sensor(database_sets: Sequence[Dict[int, dict]],
                      query_sets: Sequence[Dict[int, dict]],
                      database_descriptors: Sequence[np.ndarray],
@@ -47,7 +56,9 @@ def recall_by_sensor(database_sets: Sequence[Dict[int, dict]],
                      sensors: Sequence[Optional[str]], **kwargs) -> Dict[SensorPair, dict]:
     """:func:`~minkunext.evaluation.recall.evaluate_descriptors` for every sensor pair of
     :func:`sensor_pairs` that has a query with a true neighbour; ``sensors``: one per test run
-    (the order of the sets); ``kwargs`` go to ``evaluate_descriptors``."""
+    (the order of the sets); ``kwargs`` go to ``evaluate_descriptors``. Each pair is evaluated
+    on the runs of its sensors alone, numbered in their order, so a (sensor, same sensor) result
+    is the protocol's on that sensor's runs, hit tables included (pairable with it)."""
     _check_sensors(sensors, len(database_sets))
     out = {}
     for db_sensor, q_sensor in sensor_pairs(sensors):
@@ -55,8 +66,11 @@ def recall_by_sensor(database_sets: Sequence[Dict[int, dict]],
         if not any(isinstance(key, int) and v for qs in kept for e in qs.values()
                    for key, v in e.items()):
             continue  # these runs never pass the same places
+        runs = [i for i, s in enumerate(sensors) if s in (db_sensor, q_sensor)]
         out[(db_sensor, q_sensor)] = evaluate_descriptors(
-            database_sets, kept, database_descriptors, query_descriptors, **kwargs)
+            [database_sets[i] for i in runs], _restrict(kept, runs),
+            [database_descriptors[i] for i in runs], [query_descriptors[i] for i in runs],
+            **kwargs)
     return out
 
 

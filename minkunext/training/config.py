@@ -148,12 +148,14 @@ PRESETS: Dict[str, TrainConfig] = {
     # per chunk, which bounds peak memory at batch 2048 (docs/performance-notes.md).
     "baseline": TrainConfig(reuse_kernel_maps=False),
     "refined": TrainConfig(epochs=500, milestones=(350, 450), reuse_kernel_maps=False),
-    # CPU preset for the synthetic demo town: a quarter-width MinkUNeXt, Kaiming init and no
-    # augmentation, sized to the demo's minutes (the trade-offs: docs/performance-notes.md).
+    # CPU preset for the synthetic demo town: a quarter-width MinkUNeXt, Kaiming init, no
+    # augmentation and a 0.02 cell (half the epoch time of 0.01 at the same recall an epoch),
+    # sized to the demo's minutes (the trade-offs: docs/performance-notes.md).
     "demo": TrainConfig(
         model_options=dict(planes=(8, 16, 32, 64, 48, 48, 32, 32), init_dim=8, descriptor_dim=256,
                            init="kaiming"),
-        epochs=14, batch_size=32, batch_split_size=32, milestones=(11,), num_workers=1,
+        quantization_size=0.02,
+        epochs=16, batch_size=32, batch_split_size=32, milestones=(13,), num_workers=1,
         val_every=5, cache_clouds=True, time_budget_s=540.0,
         augmentation=AugmentationConfig(enabled=False)),
     # A few seconds on any machine: for tests and smoke runs.

@@ -30,10 +30,10 @@ class SynthConfig:
 PRESETS: Dict[str, SynthConfig] = {
     "tiny": SynthConfig(blocks=1, runs=3, beams=16, azimuths=1024, scan_spacing=2.0,
                         test_spacing=20.0, train_spacing=20.0, moving=4),
-    # training submaps every 5 m (test every 20 m): twice the training data of 10 m, for a
-    # better demo model at a little more preprocessing (docs/performance-notes.md)
+    # training submaps every 2.5 m (test every 20 m): four times the training data of 10 m, for
+    # a better demo model at a little more preprocessing (docs/performance-notes.md)
     "demo": SynthConfig(blocks=2, runs=5, beams=32, azimuths=720, scan_spacing=2.5,
-                        train_spacing=5.0),
+                        train_spacing=2.5),
     "full": SynthConfig(blocks=6, runs=20, beams=64, azimuths=1800, scan_spacing=1.0),
     # enough queries to tell methods apart, and runs of both sensors (two of each in turn, so
     # that each sensor drives both directions) for the cross-sensor protocols
