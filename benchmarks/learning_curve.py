@@ -95,7 +95,8 @@ def main() -> None:
     if had is not None and had != len(ts):
         ap.error(f"{out}: its runs trained on {had} submaps, this call on {len(ts)} "
                  "(--train-submaps); choose another --name")
-    print(f"{len(ts)} training submaps (of {all_submaps}), evaluated on {area.name}; budgets {args.epochs} epochs")
+    print(f"{len(ts)} training submaps (of {all_submaps}), evaluated on {area.name}; budgets "
+          f"{args.epochs} epochs")
     base_sets = ["val_every=0", "time_budget_s=null"] + list(args.set)
     configs = {}  # each model's config (a budget changes only its epochs)
     for name in args.models:
