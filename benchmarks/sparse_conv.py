@@ -40,6 +40,8 @@ from _common import (DTYPES, add_load_args, add_precision_arg, apply_backend, bu
 LAYERS = [
     ("stem k5 1->32", "conv", 5, 1, 1, 1, 32),
     ("down k2 s2 32->64", "conv", 2, 2, 1, 32, 64),
+    ("subm k3 32->128 (ts2)", "conv", 3, 1, 2, 32, 128),
+    ("subm k3 128->32 (ts2)", "conv", 3, 1, 2, 128, 32),
     ("subm k3 64->256 (ts4)", "conv", 3, 1, 4, 64, 256),
     ("subm k3 256->1024 (ts16)", "conv", 3, 1, 16, 256, 1024),
     ("k1 128->512 (ts2)", "conv", 1, 1, 2, 128, 512),

@@ -1,8 +1,9 @@
 """The sparse-convolution backend dispatcher and the cpp backend against the torch reference.
 
-Every convolution test parametrised with the ``conv_path`` fixture (tests/conftest.py) also runs
-on the cpp backend against dense ``torch.nn.functional`` convolutions; here: selection, fall back,
-the build name and a whole network's descriptors and gradients, cpp vs torch."""
+The convolution tests parametrised with the ``conv_path`` fixture (tests/conftest.py) also run
+with the cpp backend selected (those in float64 run on torch); tests/test_cpp_kernel.py checks the
+kernel's every path in fp32 and bf16 against float64; here: selection, fall back, the build name
+and a whole network's descriptors and gradients, cpp vs torch."""
 from __future__ import annotations
 
 import logging

@@ -30,6 +30,10 @@ _DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 _module = None
 _failed: Optional[str] = None
 WEIGHT_CHUNK = 256  # pairs per weight-gradient GEMM
+# The BLAS sgemm torch links (MKL on x86): forward / input-gradient GEMMs whose reduction has at
+# least BLAS_MIN_K channels, and every weight-gradient GEMM; 0: ATen's brgemm throughout.
+BLAS_MIN_K = 128
+WEIGHT_GRAD_BLAS = True
 
 
 def cache_dir() -> Path:
@@ -132,7 +136,7 @@ class CppBackend:
         out_t, _, ident, _ = neighbour_tables(kmap)
         b = torch.empty(0) if bias is None else bias.reshape(-1).float().contiguous()
         return _module.gather_gemm(out_t, ident, feats.contiguous(), weight.float().contiguous(),
-                                   b, _block(weight.shape[1]), _TILE)
+                                   b, _block(weight.shape[1]), _TILE, BLAS_MIN_K)
 
     def backward(self, grad_out: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor,
                  kmap: KernelMap, need_x: bool, need_w: bool,
@@ -145,8 +149,9 @@ class CppBackend:
         if need_x:
             wt = weight.float().transpose(1, 2).contiguous()
             grad_x = _module.gather_gemm(in_t, ident, grad_out, wt, torch.empty(0),
-                                         _block(weight.shape[2]), _TILE)
+                                         _block(weight.shape[2]), _TILE, BLAS_MIN_K)
         if need_w:
             grad_w = _module.weight_grad(kmap.in_idx, kmap.out_idx, bounds, feats.contiguous(),
-                                         grad_out, WEIGHT_CHUNK).to(weight_dtype)
+                                         grad_out, WEIGHT_CHUNK, WEIGHT_GRAD_BLAS
+                                         ).to(weight_dtype)
         return grad_x, grad_w

@@ -8,7 +8,9 @@
 //   leaves its blocks to the others).
 // weight_grad: grad_w[k] = sum over the pairs (i, o) of offset k of src[i]^T grad[o], in chunks
 //   of pairs, each thread into its own fp32 partial sums, added at the end.
-// The GEMMs are ATen's cpublas::brgemm (oneDNN's JIT kernels where present).
+// The GEMMs are ATen's cpublas::brgemm (oneDNN's JIT kernels where present), or the BLAS sgemm
+// that torch links (MKL on x86) where the reduction is long (brgemm does not block it for the
+// cache); inputs of at most kDirect channels skip the GEMM for a multiply-add per row.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
@@ -19,7 +21,34 @@
 #include <cstring>
 #include <vector>
 
+// The sgemm torch is linked with (MKL / OpenBLAS), found at load time; null where absent.
+extern "C" void sgemm_(const char*, const char*, const int*, const int*, const int*, const float*,
+                       const float*, const int*, const float*, const int*, const float*, float*,
+                       const int*) __attribute__((weak));
+
 namespace {
+
+constexpr int64_t kDirect = 4;        // at most this many input channels: no GEMM
+
+#if defined(__x86_64__) || defined(_M_X64)
+inline bool have_sgemm() { return sgemm_ != nullptr; }  // MKL: sequential inside our threads
+#else
+inline bool have_sgemm() { return false; }
+#endif
+
+// Row-major C[m, n] (ld n) = (add ? C : 0) + A[m, k] (ld lda) @ B[k, n] (ld ldb); blas: sgemm.
+inline void block_gemm(int64_t m, int64_t n, int64_t k, const float* A, int64_t lda,
+                       const float* B, int64_t ldb, float* C, bool add, bool blas) {
+  const int64_t ldc = n;
+  if (blas) {  // column-major: C^T = B^T A^T
+    const int mi = static_cast<int>(n), ni = static_cast<int>(m), ki = static_cast<int>(k);
+    const int la = static_cast<int>(ldb), lb = static_cast<int>(lda), lc = static_cast<int>(ldc);
+    const float one = 1.f, beta = add ? 1.f : 0.f;
+    sgemm_("N", "N", &mi, &ni, &ki, &one, B, &la, A, &lb, &beta, C, &lc);
+    return;
+  }
+  at::native::cpublas::brgemm(m, n, k, lda, ldb, ldc, add, A, B, C);
+}
 
 constexpr int64_t kAlign = 16;  // GEMM row counts are padded to this (fewer distinct kernels)
 
@@ -42,7 +71,7 @@ inline void load_row<float>(const float* src, float* dst, int64_t n) {
 template <typename T>
 void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, const float* w,
                       const float* bias, T* out, int64_t rows, int64_t K, int64_t cin,
-                      int64_t cout, int64_t block, int64_t tile) {
+                      int64_t cout, int64_t block, int64_t tile, int64_t blas_min_k) {
   const int64_t nblocks = (rows + block - 1) / block, ntiles = (cout + tile - 1) / tile;
   const int64_t nitems = nblocks * ntiles;
   // the weight of each column tile, [K, cin, ldt] contiguous (ldt: tile width, padded)
@@ -57,6 +86,7 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
     }
   });
   std::atomic<int64_t> next{0};
+  const bool long_k = blas_min_k > 0 && cin >= blas_min_k && have_sgemm();
   const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nitems));
   at::parallel_for(0, nthreads, 1, [&](int64_t, int64_t) {
     std::vector<float> acc(block * tile), a(block * lda), prod(block * tile);
@@ -69,12 +99,27 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
         if (bias != nullptr) std::memcpy(&acc[j * nt], bias + c0, nt * sizeof(float));
         else std::fill(&acc[j * nt], &acc[j * nt] + nt, 0.f);
       }
-      for (int64_t k = 0; k < K; ++k) {
-        const float* wk = &wp[((it % ntiles) * K + k) * cin * ldt];
+      const float* wt = &wp[(it % ntiles) * K * cin * ldt];  // this tile's [K, cin, ldt]
+      if (cin <= kDirect) {  // a multiply-add per neighbour and channel, row by row
+        for (int64_t j = 0; j < n; ++j) {
+          float* dst = &acc[j * nt];
+          const int32_t* tr = table + (s + j) * K;
+          for (int64_t k = 0; k < K; ++k) {
+            const int32_t r = tr[k];
+            if (r < 0) continue;
+            for (int64_t c = 0; c < cin; ++c) {
+              const float v = static_cast<float>(src[static_cast<int64_t>(r) * cin + c]);
+              const float* wr = wt + (k * cin + c) * ldt;
+              for (int64_t q = 0; q < nt; ++q) dst[q] += v * wr[q];
+            }
+          }
+        }
+      }
+      for (int64_t k = 0; k < K && cin > kDirect; ++k) {
+        const float* wk = wt + k * cin * ldt;
         if (ident[k] && std::is_same<T, float>::value) {  // rows s..e onto themselves
-          at::native::cpublas::brgemm(n, nt, cin, cin, ldt, nt, true,
-                                      reinterpret_cast<const float*>(src) + s * cin, wk,
-                                      acc.data());
+          block_gemm(n, nt, cin, reinterpret_cast<const float*>(src) + s * cin, cin, wk, ldt,
+                     acc.data(), true, long_k);
           continue;
         }
         int64_t m = 0;
@@ -85,13 +130,13 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
           local[m++] = static_cast<int32_t>(j);
         }
         if (m == 0) continue;
-        if (m == n && ident[k]) {  // every row, in order: accumulate in place
-          at::native::cpublas::brgemm(n, nt, cin, lda, ldt, nt, true, a.data(), wk, acc.data());
+        if (m == n) {  // every row of the block, in order: accumulate in place
+          block_gemm(n, nt, cin, a.data(), lda, wk, ldt, acc.data(), true, long_k);
           continue;
         }
-        const int64_t mp = std::min(pad_rows(m), block);
+        const int64_t mp = long_k ? m : std::min(pad_rows(m), block);  // brgemm: fewer shapes
         std::fill(a.begin() + m * lda, a.begin() + mp * lda, 0.f);
-        at::native::cpublas::brgemm(mp, nt, cin, lda, ldt, nt, false, a.data(), wk, prod.data());
+        block_gemm(mp, nt, cin, a.data(), lda, wk, ldt, prod.data(), false, long_k);
         for (int64_t i = 0; i < m; ++i) {
           float* dst = &acc[local[i] * nt];
           const float* p = &prod[i * nt];
@@ -111,7 +156,7 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
 template <typename T>
 void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64_t* bounds,
                       const T* src, const T* grad, float* gw, int64_t K, int64_t cin,
-                      int64_t cout, int64_t chunk) {
+                      int64_t cout, int64_t chunk, bool blas) {
   std::vector<std::pair<int64_t, int64_t>> items;  // (offset, first pair)
   for (int64_t k = 0; k < K; ++k)
     for (int64_t p = bounds[k]; p < bounds[k + 1]; p += chunk) items.emplace_back(k, p);
@@ -120,15 +165,40 @@ void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64
   const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nitems));
   std::vector<std::vector<float>> partial(nthreads);
   const int64_t ldg = padded_ld(cout);
+  const bool use_sgemm = blas && have_sgemm() && cin > kDirect;
   std::atomic<int64_t> next{0}, slot{0};
   at::parallel_for(0, nthreads, 1, [&](int64_t, int64_t) {
     const int64_t me = slot++;
     std::vector<float>& part = partial[me];
     part.assign(K * cin * ldg, 0.f);
-    std::vector<float> xt(cin * (chunk + 16)), g(chunk * ldg), row(cin);
+    std::vector<float> xt(use_sgemm ? 0 : cin * (chunk + 16)), g(chunk * ldg), row(cin);
+    std::vector<float> xr(use_sgemm ? chunk * cin : 0);
     for (int64_t it = next++; it < nitems; it = next++) {
       const int64_t k = items[it].first, p0 = items[it].second;
       const int64_t m = std::min(chunk, bounds[k + 1] - p0), mp = pad_rows(m), ldx = padded_ld(mp);
+      float* pk = &part[k * cin * ldg];
+      if (cin <= kDirect) {  // a multiply-add per pair and channel
+        for (int64_t j = 0; j < m; ++j) {
+          load_row(grad + out_idx[p0 + j] * cout, g.data(), cout);
+          for (int64_t c = 0; c < cin; ++c) {
+            const float v = static_cast<float>(src[in_idx[p0 + j] * cin + c]);
+            float* dst = pk + c * ldg;
+            for (int64_t q = 0; q < cout; ++q) dst[q] += v * g[q];
+          }
+        }
+        continue;
+      }
+      if (use_sgemm) {  // part[cin, cout] += X^T G, no transposed copy: column-major G^T X
+        for (int64_t j = 0; j < m; ++j) {
+          load_row(src + in_idx[p0 + j] * cin, &xr[j * cin], cin);
+          load_row(grad + out_idx[p0 + j] * cout, &g[j * ldg], cout);
+        }
+        const int mi = static_cast<int>(cout), ni = static_cast<int>(cin), ki = static_cast<int>(m);
+        const int la = static_cast<int>(ldg), lb = static_cast<int>(cin), lc = static_cast<int>(ldg);
+        const float one = 1.f;
+        sgemm_("N", "T", &mi, &ni, &ki, &one, g.data(), &la, xr.data(), &lb, &one, pk, &lc);
+        continue;
+      }
       for (int64_t j = 0; j < m; ++j) {
         load_row(src + in_idx[p0 + j] * cin, row.data(), cin);
         for (int64_t c = 0; c < cin; ++c) xt[c * ldx + j] = row[c];
@@ -136,8 +206,7 @@ void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64
       }
       for (int64_t c = 0; c < cin; ++c) std::fill(&xt[c * ldx + m], &xt[c * ldx + mp], 0.f);
       std::fill(g.begin() + m * ldg, g.begin() + mp * ldg, 0.f);
-      at::native::cpublas::brgemm(cin, cout, mp, ldx, ldg, ldg, true, xt.data(), g.data(),
-                                  &part[k * cin * ldg]);
+      at::native::cpublas::brgemm(cin, cout, mp, ldx, ldg, ldg, true, xt.data(), g.data(), pk);
     }
     at::native::cpublas::brgemm_release(false);
   });
@@ -159,7 +228,7 @@ void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64
 // out [rows, cout] in src's dtype; w fp32 [K, cin, cout]; bias fp32 [cout] or empty.
 torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tensor src,
                           torch::Tensor w, torch::Tensor bias, int64_t block,
-                          int64_t tile) {
+                          int64_t tile, int64_t blas_min_k) {
   TORCH_CHECK(table.dtype() == torch::kInt32 && table.is_contiguous() && table.dim() == 2,
               "table: contiguous int32 [rows, K]");
   TORCH_CHECK(w.dtype() == torch::kFloat32 && w.is_contiguous() && w.dim() == 3, "w: fp32 [K, cin, cout]");
@@ -176,14 +245,14 @@ torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tenso
     gather_gemm_impl<scalar_t>(table.data_ptr<int32_t>(), ident.data_ptr<bool>(),
                                src.data_ptr<scalar_t>(), w.data_ptr<float>(), b,
                                out.data_ptr<scalar_t>(), rows, K, cin, cout, block,
-                               std::min(tile, cout));
+                               std::min(tile, cout), blas_min_k);
   });
   return out;
 }
 
 // fp32 [K, cin, cout]; pairs grouped by offset (bounds [K + 1]).
 torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Tensor bounds,
-                          torch::Tensor src, torch::Tensor grad, int64_t chunk) {
+                          torch::Tensor src, torch::Tensor grad, int64_t chunk, bool blas) {
   TORCH_CHECK(in_idx.dtype() == torch::kInt64 && out_idx.dtype() == torch::kInt64 &&
               bounds.dtype() == torch::kInt64, "indices: int64");
   TORCH_CHECK(src.is_contiguous() && grad.is_contiguous() && src.scalar_type() == grad.scalar_type(),
@@ -196,12 +265,15 @@ torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Te
     weight_grad_impl<scalar_t>(in_idx.data_ptr<int64_t>(), out_idx.data_ptr<int64_t>(),
                                bounds.data_ptr<int64_t>(), src.data_ptr<scalar_t>(),
                                grad.data_ptr<scalar_t>(), gw.data_ptr<float>(), K, cin, cout,
-                               chunk);
+                               chunk, blas);
   });
   return gw;
 }
 
+bool has_blas() { return have_sgemm(); }
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("has_blas", &has_blas, "whether the BLAS sgemm torch links is reachable");
   m.def("gather_gemm", &gather_gemm, "output-stationary gather-GEMM (forward / input gradient)");
   m.def("weight_grad", &weight_grad, "weight gradient of a sparse convolution");
 }
