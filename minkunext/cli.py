@@ -18,11 +18,25 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"minkunext {__version__}")
     ap.add_argument("--debug", action="store_true",
                     help="show the traceback of an error (also MINKUNEXT_DEBUG=1)")
+    ap.add_argument("--threads", type=_threads, default=None, metavar="N",
+                    help="CPU threads (default: one per core, or OMP_NUM_THREADS); where other "
+                         "programs keep cores busy, the cores they leave free: more threads "
+                         "than free cores run several times slower (docs/performance.md)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND",
                             help="'minkunext COMMAND --help' for its options")
     for name in COMMANDS:
         importlib.import_module(f".commands.{name}", __package__).register(sub)
     return ap
+
+
+def _threads(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return n
 
 
 def _reader_gone() -> int:
@@ -69,6 +83,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         args.argv = list(sys.argv[1:] if argv is None else argv)  # for results' provenance
         from .runtime import tune_cpu_allocator
         tune_cpu_allocator()
+        if args.threads is not None:
+            import torch
+            torch.set_num_threads(args.threads)
     except KeyboardInterrupt:
         print("minkunext: interrupted", file=sys.stderr)
         return 130

@@ -151,13 +151,16 @@ def test_layer_bf16_cpp_is_as_near_float64_as_torch_bf16():
         assert err_c <= 1.5 * err_t + 1e-3, (what, err_c, err_t)
 
 
-def test_cpp_fuses_k3_and_upsampling_and_leaves_the_rest_to_torch():
+def test_cpp_fuses_the_stem_and_narrow_k3_and_leaves_the_rest_to_torch():
     from minkunext.sparse import Conv3d, ConvTranspose3d
     from minkunext.sparse.kernel_map import build_kernel_map
     x = collate(street_batch(2, 512, seed=2), 0.02)
     down = x.manager.downsample(x.cset, 2)
     maps = {
         "k3": (build_kernel_map(x.cset, x.cset, 3, 1, False), Conv3d(8, 8, 3).weight),
+        "k3 64->256": (build_kernel_map(x.cset, x.cset, 3, 1, False), Conv3d(64, 256, 3).weight),
+        "k3 128->256": (build_kernel_map(x.cset, x.cset, 3, 1, False),
+                        Conv3d(128, 256, 3).weight),
         "k1": (build_kernel_map(x.cset, x.cset, 1, 1, False), Conv3d(8, 8, 1).weight),
         "down": (build_kernel_map(x.cset, down, 2, 1, False), Conv3d(8, 8, 2, stride=2).weight),
         "up": (build_kernel_map(down, x.cset, 2, 1, True),
@@ -165,4 +168,5 @@ def test_cpp_fuses_k3_and_upsampling_and_leaves_the_rest_to_torch():
         "stem": (build_kernel_map(x.cset, x.cset, 5, 1, False), Conv3d(1, 8, 5).weight),
     }
     fused = {name: cpp._fused(w, km) for name, (km, w) in maps.items()}
-    assert fused == {"k3": True, "k1": False, "down": False, "up": True, "stem": False}
+    assert fused == {"k3": True, "k3 64->256": True, "k3 128->256": False, "k1": False,
+                     "down": False, "up": False, "stem": True}

@@ -118,3 +118,18 @@ def test_embed_submaps_and_raw_scans(tmp_path, capsys):
     assert main(["embed", str(tmp_path / "scan.npy"), "--checkpoint", str(tmp_path / "m.pt"),
                  "--out", str(tmp_path / "bad.npz")]) == 2  # not a 4096-point submap
     assert "scan.npy" in capsys.readouterr().err
+
+
+def test_threads_sets_the_cpu_threads_and_rejects_zero(capsys):
+    before = torch.get_num_threads()
+    want = 1 if before != 1 else 2
+    try:
+        assert main(["--threads", str(want), "models"]) == 0
+        assert torch.get_num_threads() == want
+    finally:
+        torch.set_num_threads(before)
+    for bad in ("0", "two"):
+        with pytest.raises(SystemExit) as e:
+            main(["--threads", bad, "models"])
+        assert e.value.code == 2
+        assert f"--threads: expected a whole number >= 1, got '{bad}'" in capsys.readouterr().err

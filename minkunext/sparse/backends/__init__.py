@@ -3,9 +3,9 @@
 Backends: ``torch`` (plain PyTorch, the reference and the fallback, every device), ``cpp`` (a
 fused C++ kernel for the CPU, built on first use; needs a C++ compiler), ``triton`` (a fused
 Triton kernel for CUDA; needs the ``triton`` package). ``auto`` picks ``torch``: as measured
-(docs/performance.md, "Sparse backends side by side"), ``cpp`` is faster for the whole network
-while other processes compete for the cores and slower on an idle machine, so it is opt-in;
-``triton`` has not been timed on a GPU yet (``benchmarks/gpu.sh``), so it is opt-in too. Choose
+(docs/performance.md, "Sparse backends side by side"), ``cpp`` is faster on the narrow k3 layers
+and no faster on the whole network, whose wide layers run at the GEMM rate on both, so it is
+opt-in; ``triton`` has not been timed on a GPU yet (``benchmarks/gpu.sh``), so it is opt-in too. Choose
 with the environment variable ``MINKUNEXT_SPARSE_BACKEND=torch|cpp|triton|auto`` or
 ``set_backend`` /
 ``use_backend``; a named backend that cannot run a device / dtype falls back to ``torch`` (said

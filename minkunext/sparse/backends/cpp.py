@@ -103,16 +103,26 @@ _TILE = 256  # output columns per work item
 
 
 FUSE_ALL = False  # tests: every layer the kernel can take runs on it
+DIRECT_CIN = 4  # inputs of at most this many channels: the kernel's multiply-add (csrc kDirect)
+FUSE_DIRECT = True  # ... which runs them (the stem) instead of torch's dense table
+FUSE_MAX_MACS = 64 * 256  # k3 layers of at most cin x cout weights an offset run fused
 
 
 def _fused(weight: torch.Tensor, kmap: KernelMap) -> bool:
-    """Layers the fused kernel runs: k3 (K = 27) and the upsampling transposed convolutions.
-    The k1 layers (one GEMM, nothing to fuse), strided downsampling and small kernels (the dense
-    table) run on torch, which was faster on them idle and under load (docs/performance.md)."""
-    if kmap.num_pairs == 0 or limits._uses_table(weight):
+    """Layers the fused kernel runs: inputs of at most DIRECT_CIN channels (the stem) and the k3
+    layers of at most FUSE_MAX_MACS weights a offset (the fine, narrow ones: 32->128, 128->32,
+    64->256). The wide k3 layers, k1 layers (one GEMM, nothing to fuse), strided downsampling
+    and upsampling run on torch, which was as fast or faster on them (docs/performance.md)."""
+    k, cin, cout = weight.shape
+    if kmap.num_pairs == 0:
         return False
-    k = weight.shape[0]
-    return FUSE_ALL or k == 27 or (k > 1 and kmap.num_out > kmap.num_in)
+    if FUSE_ALL and not limits._uses_table(weight):
+        return True
+    if FUSE_DIRECT and k > 1 and cin <= DIRECT_CIN:
+        return True
+    if limits._uses_table(weight):
+        return False
+    return k == 27 and cin * cout <= FUSE_MAX_MACS
 
 
 class CppBackend:
