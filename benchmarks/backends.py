@@ -10,6 +10,7 @@ measured in turn; ``--load N`` adds N busy processes competing for the cores (as
 programs of a robot do). The network rows: inference clouds/s (batch 16) and training
 forward+backward ms per cloud, and the largest descriptor difference of cpp vs torch.
 Run: python benchmarks/backends.py [--threads 1 2] [--load 0 2] [--repeat 5] [--precision fp32]
+     [--fuse-all] [--cpp-brgemm-only] [--no-network]
 Smoke run: add --clouds 2 --points 1024 --repeat 1
 """
 from __future__ import annotations
@@ -119,7 +120,17 @@ def main() -> None:
     ap.add_argument("--clouds", type=int, default=16)
     ap.add_argument("--points", type=int, default=4096)
     ap.add_argument("--no-network", action="store_true")
+    ap.add_argument("--fuse-all", action="store_true",
+                    help="every layer the cpp kernel can take runs on it (not only those it is "
+                         "routed: cpp._fused)")
+    ap.add_argument("--cpp-brgemm-only", action="store_true",
+                    help="the cpp kernel without the BLAS sgemm (ATen's brgemm throughout)")
     args = ap.parse_args()
+    from minkunext.sparse.backends import cpp
+    if args.fuse_all:
+        cpp.FUSE_ALL = True
+    if args.cpp_brgemm_only:
+        cpp.BLAS_MIN_K, cpp.WEIGHT_GRAD_BLAS = 0, False
     from minkunext.runtime import tune_cpu_allocator
     print(machine_line() + f", glibc allocator tuned: {tune_cpu_allocator()}, {args.precision}")
     clouds = street_batch(args.clouds, args.points, seed=0)
