@@ -93,3 +93,17 @@ def test_bf16_layer_is_one_rounding_from_float64(case, fuse_all):
     for r, c, what in zip(ref, got, ("output", "input grad", "weight grad", "bias grad")):
         err = float((c - r).abs().max() / r.abs().max())
         assert err <= 2e-2, (what, err)
+
+
+@pytest.mark.parametrize("case", [CASES[3], CASES[4], CASES[5]],
+                         ids=["two-tiles", "long-reduction", "strided"])
+def test_fp32_layer_without_blas_equals_float64_reference(case, fuse_all, monkeypatch):
+    """ATen's brgemm throughout (as where torch links no sgemm): the same results."""
+    monkeypatch.setattr(cpp, "BLAS_MIN_K", 0)
+    monkeypatch.setattr(cpp, "WEIGHT_GRAD_BLAS", False)
+    ref = _run(case, "torch", torch.float64)
+    got = _run(case, "cpp", torch.float32)
+    assert fuse_all == ["gather_gemm", "gather_gemm", "weight_grad"]
+    for r, c, what in zip(ref, got, ("output", "input grad", "weight grad", "bias grad")):
+        err = float((c - r).abs().max() / r.abs().max())
+        assert err <= 1e-5, (what, err)
