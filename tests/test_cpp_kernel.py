@@ -69,30 +69,30 @@ def fuse_all(monkeypatch):
     yield calls
 
 
+def _check(case, dtype: torch.dtype, calls, tol: float) -> None:
+    """The cpp kernel (all three functions) against the float64 torch path, within ``tol``."""
+    ref = _run(case, "torch", torch.float64)
+    got = _run(case, "cpp", dtype)
+    assert calls == ["gather_gemm", "gather_gemm", "weight_grad"]  # forward, both gradients
+    for r, c, what in zip(ref, got, ("output", "input grad", "weight grad", "bias grad")):
+        assert r.abs().max() > 0, what
+        err = float((c - r).abs().max() / r.abs().max())
+        assert err <= tol, (what, err)
+
+
 @pytest.mark.parametrize("block", [16, None])
 @pytest.mark.parametrize("case", CASES, ids=lambda c: f"k{c[0]}s{c[1]}{'t' if c[2] else ''}-"
                          f"{c[3]}x{c[4]}")
 def test_fp32_layer_equals_float64_reference(case, block, fuse_all, monkeypatch):
     if block is not None:  # small blocks: many of them whole for an offset, some partial
         monkeypatch.setattr(cpp, "_block", lambda cin: block)
-    ref = _run(case, "torch", torch.float64)
-    got = _run(case, "cpp", torch.float32)
-    assert fuse_all == ["gather_gemm", "gather_gemm", "weight_grad"]  # forward, both gradients
-    for r, c, what in zip(ref, got, ("output", "input grad", "weight grad", "bias grad")):
-        assert r.abs().max() > 0, what
-        err = float((c - r).abs().max() / r.abs().max())
-        assert err <= 1e-5, (what, err)
+    _check(case, torch.float32, fuse_all, 1e-5)
 
 
 @pytest.mark.parametrize("case", [CASES[0], CASES[4], CASES[7]],
                          ids=["stem", "long-reduction", "transposed-multiply-add"])
 def test_bf16_layer_is_one_rounding_from_float64(case, fuse_all):
-    ref = _run(case, "torch", torch.float64)
-    got = _run(case, "cpp", torch.bfloat16)
-    assert fuse_all == ["gather_gemm", "gather_gemm", "weight_grad"]
-    for r, c, what in zip(ref, got, ("output", "input grad", "weight grad", "bias grad")):
-        err = float((c - r).abs().max() / r.abs().max())
-        assert err <= 2e-2, (what, err)
+    _check(case, torch.bfloat16, fuse_all, 2e-2)
 
 
 @pytest.mark.parametrize("case", [CASES[3], CASES[4], CASES[5]],
@@ -101,9 +101,4 @@ def test_fp32_layer_without_blas_equals_float64_reference(case, fuse_all, monkey
     """ATen's brgemm throughout (as where torch links no sgemm): the same results."""
     monkeypatch.setattr(cpp, "BLAS_MIN_K", 0)
     monkeypatch.setattr(cpp, "WEIGHT_GRAD_BLAS", False)
-    ref = _run(case, "torch", torch.float64)
-    got = _run(case, "cpp", torch.float32)
-    assert fuse_all == ["gather_gemm", "gather_gemm", "weight_grad"]
-    for r, c, what in zip(ref, got, ("output", "input grad", "weight grad", "bias grad")):
-        err = float((c - r).abs().max() / r.abs().max())
-        assert err <= 1e-5, (what, err)
+    _check(case, torch.float32, fuse_all, 1e-5)
