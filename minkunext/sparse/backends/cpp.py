@@ -116,13 +116,11 @@ def _fused(weight: torch.Tensor, kmap: KernelMap) -> bool:
     k, cin, cout = weight.shape
     if kmap.num_pairs == 0:
         return False
-    if FUSE_ALL and not limits._uses_table(weight):
-        return True
     if FUSE_DIRECT and k > 1 and cin <= DIRECT_CIN:
         return True
     if limits._uses_table(weight):
         return False
-    return k == 27 and cin * cout <= FUSE_MAX_MACS
+    return FUSE_ALL or (k == 27 and cin * cout <= FUSE_MAX_MACS)
 
 
 class CppBackend:

@@ -114,8 +114,7 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
             }
           }
         }
-      }
-      for (int64_t k = 0; k < K && cin > kDirect; ++k) {
+      } else for (int64_t k = 0; k < K; ++k) {  // a gathered GEMM per offset
         const float* wk = wt + k * cin * ldt;
         if (ident[k] && std::is_same<T, float>::value) {  // rows s..e onto themselves
           block_gemm(n, nt, cin, reinterpret_cast<const float*>(src) + s * cin, cin, wk, ldt,
@@ -270,10 +269,7 @@ torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Te
   return gw;
 }
 
-bool has_blas() { return have_sgemm(); }
-
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("has_blas", &has_blas, "whether the BLAS sgemm torch links is reachable");
   m.def("gather_gemm", &gather_gemm, "output-stationary gather-GEMM (forward / input gradient)");
   m.def("weight_grad", &weight_grad, "weight gradient of a sparse convolution");
 }
