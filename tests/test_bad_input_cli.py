@@ -120,6 +120,7 @@ RANGES = [
     (["synth", "--out", "o", "--runs", "0"], "--runs"),
     (["synth", "--out", "o", "--runs", "-2"], "--runs"),
     (["synth", "--out", "o", "--seed", "-1"], "--seed"),
+    (["synth", "--out", "o", "--train-spacing", "0"], "--train-spacing"),
     (["embed", "x", "--out", "o.npz", "--batch-size", "0"], "--batch-size"),
     (["embed", "x", "--out", "o.npz", "--raw", "--crop", "-5"], "--crop"),
     (["evaluate", "--root", "r", "--batch-size", "-1"], "--batch-size"),

@@ -230,3 +230,35 @@ def test_synth_frame_scale_is_recorded_checked_and_old_records_read_as_max(tmp_p
     (base / "synth_config.json").write_text(json.dumps(rec))  # old again (begin rewrote it)
     with pytest.raises(ValueError, match=r"another configuration \(frame_scale: 'max' -> 'crop'\)"):
         gen._begin_town(base, replace(cfg, frame_scale="crop"), rebuild=False)
+
+
+@pytest.mark.parametrize("argv, expected", [
+    ([], {}),
+    (["--scale", "crop"], {"frame_scale": "crop"}),
+    (["--scale", "30"], {"frame_scale": 30.0}),
+    (["--train-spacing", "7.5", "--runs", "2"], {"train_spacing": 7.5, "runs": 2}),
+])
+def test_synth_cli_passes_the_frame_and_spacing_to_the_generator(tmp_path, monkeypatch, argv,
+                                                                  expected):
+    from minkunext.cli import main
+    from types import SimpleNamespace
+
+    from minkunext.data.synth import generate as gen
+    seen = {}
+
+    def fake(out, preset, **kw):
+        seen.update(kw)
+        return {"scans": 0, "rays": 0, "sim_s": 0.0, "scans_per_s": 0.0, "rays_per_s": 0.0,
+                "prep_s": 0.0, "test_submaps": 0, "train_submaps": 0,
+                "area": SimpleNamespace(folder="synth")}
+
+    monkeypatch.setattr(gen, "generate_town", fake)
+    assert main(["synth", "--out", str(tmp_path / "T"), "--preset", "tiny", *argv]) == 0
+    assert {k: v for k, v in seen.items() if k not in ("seed", "rebuild")} == expected
+
+
+def test_synth_cli_refuses_an_unknown_scale_naming_it(tmp_path, capsys):
+    from minkunext.cli import main
+    assert main(["synth", "--out", str(tmp_path / "T"), "--preset", "tiny", "--scale", "wide"]) == 2
+    assert "--scale" in capsys.readouterr().err
+    assert not (tmp_path / "T").exists()

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Dict, Tuple, Union
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class SynthConfig:
     sensors: Tuple[str, ...] = ()  # sensor of each run, cycled; empty: every run ``sensor``
     # the submap frame's scale rule: "max" (each submap's own extent, the released benchmark's
     # rule) or "crop" (the crop radius: one metric cell size for every submap and sensor)
-    frame_scale: str = "max"
+    frame_scale: Union[str, float] = "max"
 
 
 PRESETS: Dict[str, SynthConfig] = {
