@@ -36,15 +36,18 @@ inline bool have_sgemm() { return sgemm_ != nullptr; }  // MKL: sequential insid
 inline bool have_sgemm() { return false; }
 #endif
 
-// Row-major C[m, n] (ld n) = (add ? C : 0) + A[m, k] (ld lda) @ B[k, n] (ld ldb); blas: sgemm.
+// Row-major C[m, n] (ld ldc) = (add ? C : 0) + op(A)[m, k] @ B[k, n] (ld ldb); op(A) is A[m, k]
+// (ld lda), or with trans_a the transpose of A stored [k, m] (sgemm only). blas: sgemm, which
+// is column-major, so it computes C^T = B^T op(A)^T.
 inline void block_gemm(int64_t m, int64_t n, int64_t k, const float* A, int64_t lda,
-                       const float* B, int64_t ldb, float* C, bool add, bool blas) {
-  const int64_t ldc = n;
-  if (blas) {  // column-major: C^T = B^T A^T
+                       const float* B, int64_t ldb, float* C, int64_t ldc, bool add, bool blas,
+                       bool trans_a = false) {
+  TORCH_CHECK(blas || !trans_a, "block_gemm: a transposed operand needs the BLAS sgemm");
+  if (blas) {
     const int mi = static_cast<int>(n), ni = static_cast<int>(m), ki = static_cast<int>(k);
     const int la = static_cast<int>(ldb), lb = static_cast<int>(lda), lc = static_cast<int>(ldc);
     const float one = 1.f, beta = add ? 1.f : 0.f;
-    sgemm_("N", "N", &mi, &ni, &ki, &one, B, &la, A, &lb, &beta, C, &lc);
+    sgemm_("N", trans_a ? "T" : "N", &mi, &ni, &ki, &one, B, &la, A, &lb, &beta, C, &lc);
     return;
   }
   at::native::cpublas::brgemm(m, n, k, lda, ldb, ldc, add, A, B, C);
@@ -118,7 +121,7 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
         const float* wk = wt + k * cin * ldt;
         if (ident[k] && std::is_same<T, float>::value) {  // rows s..e onto themselves
           block_gemm(n, nt, cin, reinterpret_cast<const float*>(src) + s * cin, cin, wk, ldt,
-                     acc.data(), true, long_k);
+                     acc.data(), nt, true, long_k);
           continue;
         }
         int64_t m = 0;
@@ -130,12 +133,12 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
         }
         if (m == 0) continue;
         if (m == n) {  // every row of the block, in order: accumulate in place
-          block_gemm(n, nt, cin, a.data(), lda, wk, ldt, acc.data(), true, long_k);
+          block_gemm(n, nt, cin, a.data(), lda, wk, ldt, acc.data(), nt, true, long_k);
           continue;
         }
         const int64_t mp = long_k ? m : std::min(pad_rows(m), block);  // brgemm: fewer shapes
         std::fill(a.begin() + m * lda, a.begin() + mp * lda, 0.f);
-        block_gemm(mp, nt, cin, a.data(), lda, wk, ldt, prod.data(), false, long_k);
+        block_gemm(mp, nt, cin, a.data(), lda, wk, ldt, prod.data(), nt, false, long_k);
         for (int64_t i = 0; i < m; ++i) {
           float* dst = &acc[local[i] * nt];
           const float* p = &prod[i * nt];
@@ -187,15 +190,12 @@ void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64
         }
         continue;
       }
-      if (use_sgemm) {  // part[cin, cout] += X^T G, no transposed copy: column-major G^T X
+      if (use_sgemm) {  // part[cin, cout] += X^T G, X read transposed in place (no copy)
         for (int64_t j = 0; j < m; ++j) {
           load_row(src + in_idx[p0 + j] * cin, &xr[j * cin], cin);
           load_row(grad + out_idx[p0 + j] * cout, &g[j * ldg], cout);
         }
-        const int mi = static_cast<int>(cout), ni = static_cast<int>(cin), ki = static_cast<int>(m);
-        const int la = static_cast<int>(ldg), lb = static_cast<int>(cin), lc = static_cast<int>(ldg);
-        const float one = 1.f;
-        sgemm_("N", "T", &mi, &ni, &ki, &one, g.data(), &la, xr.data(), &lb, &one, pk, &lc);
+        block_gemm(cin, cout, m, xr.data(), cin, g.data(), ldg, pk, ldg, true, true, true);
         continue;
       }
       for (int64_t j = 0; j < m; ++j) {
