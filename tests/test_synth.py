@@ -295,3 +295,24 @@ def test_moving_objects_move_along_streets_at_their_speed():
         step = np.abs(d[:2]).max()
         lo, hi = (0.4, 0.8) if k % 3 == 0 else (2.0, 5.0)  # pedestrians 0.8-1.6, cars 4-10 m/s
         assert (np.count_nonzero(d) == 1 and lo - 1e-9 <= step <= hi + 1e-9) or step > town.size / 2
+
+
+def test_runs_built_in_worker_processes_write_the_same_files(tmp_path):
+    def files(root):
+        return {p.relative_to(root).as_posix(): p.read_bytes()
+                for p in sorted((root / "synth").rglob("*")) if p.is_file()}
+    one = generate_town(tmp_path / "one", "tiny", progress=False, runs=2, workers=1)
+    two = generate_town(tmp_path / "two", "tiny", progress=False, runs=2, workers=2)
+    assert (one["workers"], two["workers"]) == (1, 2)
+    a, b = files(tmp_path / "one"), files(tmp_path / "two")
+    assert len(a) > 20 and a.keys() == b.keys()
+    assert [k for k in a if a[k] != b[k]] == []
+    counts = ("scans", "rays", "test_submaps", "train_submaps")
+    assert [one[k] for k in counts] == [two[k] for k in counts]
+
+
+def test_worker_count_is_checked(tmp_path):
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers: expected an integer >= 1"):
+            generate_town(tmp_path / "T", "tiny", progress=False, runs=1, workers=bad)
+    assert not (tmp_path / "T").exists()

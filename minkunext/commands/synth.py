@@ -18,7 +18,7 @@ def run(args: argparse.Namespace) -> int:
     if args.train_spacing is not None:
         overrides["train_spacing"] = args.train_spacing
     st = generate_town(args.out, args.preset, seed=args.seed, rebuild=args.rebuild,
-                      **overrides)
+                      workers=args.workers, **overrides)
     print(synth_stats_line(st))
     if st.get("rebuilt"):
         print(f"rebuilt {st['rebuilt']} submap file(s) that differed from what was written")
@@ -41,6 +41,9 @@ def register(sub) -> None:
                    "(the crop half-size: one metric cell for every submap and sensor) or a number")
     p.add_argument("--train-spacing", type=positive_float,
                    help="metres between training submaps (default: the preset's)")
+    p.add_argument("--workers", type=positive_int,
+                   help="processes building runs side by side (default: one a CPU, at most 8 "
+                   "and the number of runs; each holds one run's scans in memory)")
     p.add_argument("--seed", type=non_negative_int, default=0,
                    help="another seed gives another town")
     p.set_defaults(func=run)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 CONFIG_NAME = "synth_config.json"  # the configuration and state (building / done) of a town
 PREVOXEL = 0.05  # metres: a submap's accumulated scans keep one point per cell of this size
 MIN_SCAN_POINTS = 10  # scans with fewer points are left out of submaps
+MAX_WORKERS = 8  # default cap on worker processes (each holds one run's scans in memory)
 
 
 def synth_area(cfg: SynthConfig, folder: str = "synth") -> Area:
@@ -115,12 +117,14 @@ def simulate_run(cfg: SynthConfig, town, r: int, sensor) -> SimulatedRun:
 
 
 def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
-                  progress: bool = True, rebuild: bool = False, **overrides) -> dict:
+                  progress: bool = True, rebuild: bool = False, workers: Optional[int] = None,
+                  **overrides) -> dict:
     """Simulate every run and write the benchmark layout under ``out_root/synth``. Resumable:
     submaps already written by the same configuration are kept. A town of another
     configuration (finished or interrupted) is refused unless ``rebuild``. The configuration is
     recorded in ``synth/synth_config.json`` with ``state: building`` first and ``state: done``
-    last. Returns timings and counts."""
+    last. ``workers`` processes build runs side by side (None: :func:`default_workers`); the
+    files do not depend on it. Returns timings and counts."""
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ValueError(f"preset: unknown {preset!r}, expected one of {sorted(PRESETS)}")
@@ -130,6 +134,11 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
     if "sensor" in overrides and "sensors" not in overrides:
         overrides["sensors"] = ()  # one sensor asked for: every run
     cfg = replace(cfg, **overrides)
+    if workers is None:
+        workers = default_workers(cfg.runs)
+    elif isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+    workers = min(workers, cfg.runs)
     sensors = {r: _sensor(cfg, run_sensor(cfg, r)) for r in range(cfg.runs)}  # unknown: refused
     frame = synth_frame(cfg)  # a bad frame_scale: refused
     area = synth_area(cfg)
@@ -137,17 +146,19 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
     base = root / area.folder
     with output_lock(root, "minkunext synth"):
         _begin_town(base, cfg, rebuild)
-        stats = _generate(root, base, cfg, area, sensors, frame, progress)
+        stats = _generate(root, base, cfg, area, sensors, frame, progress, workers)
         _write_town_record(base, cfg, "done")
     return stats
 
 
 def synth_stats_line(st: dict) -> str:
     """One line of a town generation's counts and rates."""
-    return (f"simulated {st['scans']} scans ({st['rays'] / 1e6:.1f} M rays) in {st['sim_s']:.1f} s "
-            f"= {st['scans_per_s']:.1f} scans/s, {st['rays_per_s'] / 1e6:.2f} M rays/s; "
-            f"preprocessing {st['prep_s']:.1f} s; {st['test_submaps']} test + "
+    per = f" (summed over {st['workers']} workers)" if st.get("workers", 1) > 1 else ""
+    line = (f"simulated {st['scans']} scans ({st['rays'] / 1e6:.1f} M rays) in {st['sim_s']:.1f} s"
+            f" = {st['scans_per_s']:.1f} scans/s, {st['rays_per_s'] / 1e6:.2f} M rays/s; "
+            f"preprocessing {st['prep_s']:.1f} s{per}; {st['test_submaps']} test + "
             f"{st['train_submaps']} training submaps")
+    return line + (f"; {st['wall_s']:.1f} s in all" if "wall_s" in st else "")
 
 
 def _town_record(base: Path) -> Optional[dict]:
@@ -185,39 +196,88 @@ def _begin_town(base: Path, cfg: SynthConfig, rebuild: bool) -> None:
     _write_town_record(base, cfg, "building")
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS says, else the machine's)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def default_workers(runs: int) -> int:
+    """Worker processes of a town: a run each, at most the usable CPUs and MAX_WORKERS."""
+    return max(1, min(runs, usable_cpus(), MAX_WORKERS))
+
+
 def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dict,
-              frame: SubmapFrame, progress: bool) -> dict:
+              frame: SubmapFrame, progress: bool, workers: int) -> dict:
     atomic_write_bytes(base / "area.json", area_to_json(area))
-    town = make_town(cfg.seed, cfg.blocks)
     stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
              "train_submaps": 0, "rebuilt": 0}
-    for r in range(cfg.runs):
-        run = run_name(r)
-        t0 = time.perf_counter()
-        sim = simulate_run(cfg, town, r, sensors[r])
-        stats["rays"] += sim.rays
-        stats["scans"] += len(sim.poses)
-        t1 = time.perf_counter()
-        stats["sim_s"] += t1 - t0
-        memo: dict = {}
-        for subdir, csv_name, spacing, key in (
-                (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
-                (TRAIN_SUBMAP_DIR, TRAIN_LOCATIONS_CSV, cfg.train_spacing, "train")):
-            opts = submap_options(cfg, frame, spacing)
-            counts: dict = {}  # resume keeps only files still as this configuration wrote
-            loc = build_submaps([_const(s) for s in sim.scans], sim.poses, root / area.folder,
-                                run, timestamps=sim.stamps, options=opts,
-                                sensor_to_world=sim.calib, csv_name=csv_name, subdir=subdir,
-                                skip_bad=True, progress=progress,
-                                reported_positions=sim.reported, prevoxel=PREVOXEL, memo=memo,
-                                rebuild=True, counts=counts, source={"synth": asdict(cfg)})
-            stats["rebuilt"] += counts.get("changed", 0)
-            stats[f"{key}_submaps"] += len(loc)
-        stats["prep_s"] += time.perf_counter() - t1
+    t0 = time.perf_counter()
+    if workers == 1:
+        town = make_town(cfg.seed, cfg.blocks)
+        parts = (_build_run(root, area, cfg, town, r, sensors[r], frame, progress)
+                 for r in range(cfg.runs))
+        for part in parts:
+            _add(stats, part)
+    else:  # runs are independent (each seeded by the town's seed and its index)
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from tqdm import tqdm
+        ctx = multiprocessing.get_context("spawn")  # no fork of a threaded parent
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            jobs = [pool.submit(_build_run_job, root, area, cfg, r, frame)
+                    for r in range(cfg.runs)]
+            with tqdm(total=cfg.runs, desc=f"runs ({workers} workers)", unit="run",
+                      disable=not progress) as bar:
+                for job in as_completed(jobs):
+                    _add(stats, job.result())  # a run's error is raised here
+                    bar.update(1)
+    stats["wall_s"] = time.perf_counter() - t0
+    stats["workers"] = workers
     stats["rays_per_s"] = stats["rays"] / max(stats["sim_s"], 1e-9)
     stats["scans_per_s"] = stats["scans"] / max(stats["sim_s"], 1e-9)
     stats["area"] = area
     return stats
+
+
+def _add(stats: dict, part: dict) -> None:
+    for k, v in part.items():
+        stats[k] += v
+
+
+def _build_run_job(root: Path, area: Area, cfg: SynthConfig, r: int, frame: SubmapFrame) -> dict:
+    """:func:`_build_run` in a worker process (no progress bars: the parent counts runs)."""
+    return _build_run(root, area, cfg, make_town(cfg.seed, cfg.blocks), r,
+                      _sensor(cfg, run_sensor(cfg, r)), frame, False)
+
+
+def _build_run(root: Path, area: Area, cfg: SynthConfig, town, r: int, sensor,
+               frame: SubmapFrame, progress: bool) -> dict:
+    """Simulate run ``r`` and write its test and training submaps; its counts and seconds."""
+    run = run_name(r)
+    t0 = time.perf_counter()
+    sim = simulate_run(cfg, town, r, sensor)
+    t1 = time.perf_counter()
+    out = {"rays": sim.rays, "scans": len(sim.poses), "sim_s": t1 - t0, "test_submaps": 0,
+           "train_submaps": 0, "rebuilt": 0}
+    memo: dict = {}
+    for subdir, csv_name, spacing, key in (
+            (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
+            (TRAIN_SUBMAP_DIR, TRAIN_LOCATIONS_CSV, cfg.train_spacing, "train")):
+        opts = submap_options(cfg, frame, spacing)
+        counts: dict = {}  # resume keeps only files still as this configuration wrote
+        loc = build_submaps([_const(s) for s in sim.scans], sim.poses, root / area.folder,
+                            run, timestamps=sim.stamps, options=opts,
+                            sensor_to_world=sim.calib, csv_name=csv_name, subdir=subdir,
+                            skip_bad=True, progress=progress,
+                            reported_positions=sim.reported, prevoxel=PREVOXEL, memo=memo,
+                            rebuild=True, counts=counts, source={"synth": asdict(cfg)})
+        out["rebuilt"] += counts.get("changed", 0)
+        out[f"{key}_submaps"] += len(loc)
+    out["prep_s"] = time.perf_counter() - t1
+    return out
 
 
 def _const(points: np.ndarray):
