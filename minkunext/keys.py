@@ -43,8 +43,9 @@ def cell_keys(ij):
     ij = np.asarray(ij, dtype=np.int64)
     if len(ij) == 0:
         return np.zeros(0, dtype=np.int64)
-    lo = ij.min(0)
-    span = [int(h) - int(l) + 1 for h, l in zip(ij.max(0), lo)]
+    # a column at a time: numpy's axis-0 reduction of an [N, 3] array is ~10x slower
+    lo = np.array([ij[:, d].min() for d in range(ij.shape[1])], dtype=np.int64)
+    span = [int(ij[:, d].max()) - int(l) + 1 for d, l in enumerate(lo)]
     if keys_fit(span):
         rel = ij - lo
         return pack_keys([rel[:, d] for d in range(ij.shape[1])], span)

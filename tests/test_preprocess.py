@@ -88,3 +88,52 @@ def test_real_scans_to_valid_submaps():
         assert_valid_submap(SubmapFrame().apply(pts))
     t, poses = read_pose_csv(REAL / "kitti00" / "poses_subset.csv")
     assert poses.shape == (2239, 4, 4) and np.allclose(poses[0, :3, :3], np.eye(3), atol=1e-6)
+
+
+def test_column_minima_equal_a_loop_over_columns(rng):
+    from minkunext.data.preprocess import _column_minima
+    xyz = np.c_[rng.uniform(-9, 9, (3000, 2)), np.round(rng.uniform(0, 2, 3000), 1)]  # ties
+    xyz[:40] = xyz[40:80]  # duplicate points: the first index of equal lowest heights wins
+    col, lowest, low_xyz = _column_minima(xyz, 2.0)
+    cells = [tuple(c) for c in np.floor(xyz[:, :2] / 2.0).astype(int)]
+    names = sorted(set(cells))  # columns numbered in key order: (i, j) lexicographic
+    want_col = np.array([names.index(c) for c in cells])
+    want_low = []
+    for c in names:
+        idx = [i for i, cc in enumerate(cells) if cc == c]
+        want_low.append(min(idx, key=lambda i: (xyz[i, 2], i)))
+    assert np.array_equal(col, want_col)
+    assert np.array_equal(lowest, want_low)
+    assert np.array_equal(low_xyz, xyz[want_low])
+
+
+def test_voxel_downsample_equals_a_row_unique_reference(rng):
+    """The bisection's voxel size and the chosen centroids, against np.unique over rows."""
+    pts = np.c_[rng.uniform(-20, 20, (6000, 2)), rng.uniform(0, 3, 6000)]
+
+    def centroids(size):
+        cells = np.floor((pts - pts.min(0)) / size).astype(np.int64)
+        _, inv, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+        sums = np.zeros((len(counts), 3))
+        np.add.at(sums, inv.reshape(-1), pts)
+        return sums / counts[:, None]
+    lo = hi = float(np.ptp(pts, axis=0).max()) + 1.0
+    while len(centroids(lo)) < 900:
+        lo /= 4.0
+    hi = min(hi, lo * 4.0)
+    for _ in range(30):
+        if hi / lo < 1.01:
+            break
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if len(centroids(mid)) >= 900 else (lo, mid)
+    cent = centroids(lo)
+    pick = np.sort(np.random.default_rng(0).choice(len(cent), 900, replace=False))
+    assert np.array_equal(voxel_downsample_exact(pts, 900), cent[pick])
+
+
+def test_column_bounds_equal_numpy_reductions(rng):
+    from minkunext.data.preprocess import column_bounds
+    for a in (rng.normal(0, 5, (777, 3)), rng.integers(-50, 50, (100, 2))):
+        lo, hi = column_bounds(a)
+        assert np.array_equal(lo, a.min(0)) and np.array_equal(hi, a.max(0))
+        assert lo.dtype == a.dtype

@@ -84,7 +84,7 @@ class SubmapFrame:
             raise ValueError(f"points: {int((~np.isfinite(xyz).all(1)).sum())} points with NaN "
                              "or Inf (drop them first)")
         if self.crop is not None:
-            xyz = xyz[np.all(np.abs(xyz[:, :2]) <= self.crop, axis=1)]
+            xyz = xyz[(np.abs(xyz[:, 0]) <= self.crop) & (np.abs(xyz[:, 1]) <= self.crop)]
             if len(xyz) == 0:
                 c = np.round(np.median(pts[:, :2], axis=0), 1).tolist()
                 raise ValueError(f"points: none within the crop of {self.crop} m around the "

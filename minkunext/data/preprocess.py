@@ -14,19 +14,35 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..keys import cell_keys as pack_cells  # integer cells [N, D] -> int64 keys (guarded)
+from ..keys import keys_fit, pack_keys
 
 GROUND_CELL = 2.0
 
 
+def column_bounds(xyz: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Per-column minima and maxima of [N, D] (the same values as ``min(0)`` / ``max(0)``, a
+    column at a time: numpy's axis-0 reduction of a narrow array is ~10x slower)."""
+    cols = range(xyz.shape[1])
+    return (np.array([xyz[:, d].min() for d in cols], dtype=xyz.dtype),
+            np.array([xyz[:, d].max() for d in cols], dtype=xyz.dtype))
+
+
 def _column_minima(xyz: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Column index of every point, and the lowest point of each column."""
-    ij = np.floor(xyz[:, :2] / cell).astype(np.int64)
-    _, col = np.unique(pack_cells(ij), return_inverse=True)
-    col = col.reshape(-1)
-    order = np.lexsort((xyz[:, 2], col))
+    key = pack_cells(np.floor(xyz[:, :2] / cell).astype(np.int64))
+    order = np.argsort(key, kind="stable")  # by column, each column's points by index
+    sorted_key = key[order]
     first = np.ones(len(order), bool)
-    first[1:] = col[order][1:] != col[order][:-1]
-    lowest = order[first]  # index of the lowest point of each column, by column
+    first[1:] = sorted_key[1:] != sorted_key[:-1]
+    group = np.cumsum(first) - 1  # columns numbered by key, as np.unique's inverse
+    col = np.empty(len(order), np.int64)
+    col[order] = group
+    z = xyz[order, 2]
+    at_min = np.flatnonzero(z == np.minimum.reduceat(z, np.flatnonzero(first))[group])
+    g = group[at_min]
+    head = np.ones(len(at_min), bool)
+    head[1:] = g[1:] != g[:-1]
+    lowest = order[at_min[head]]  # each column's lowest point (of equal heights the first)
     return col, lowest, xyz[lowest]
 
 
@@ -42,7 +58,8 @@ def _centring(xyz: np.ndarray) -> np.ndarray:
         raise ValueError(f"points: expected [N, 3] with N > 0, got shape {list(xyz.shape)}")
     if not np.isfinite(xyz[:, :3]).all():
         raise ValueError("points: NaN or Inf coordinates")
-    extent = float(np.ptp(xyz[:, :3], axis=0).max())
+    lo, hi = column_bounds(xyz[:, :3])
+    extent = float((hi - lo).max())
     if extent > MAX_EXTENT:
         raise ValueError(f"points: spread over {extent:.3g} m, more than the {MAX_EXTENT:.0e} m "
                          "ground removal takes (not metres, or not one place?)")
@@ -66,7 +83,8 @@ def fit_ground_plane(xyz: np.ndarray, seed: int = 0, iterations: int = 200,
     best, best_count = None, -1
     for _ in range(iterations):
         p = cand[rng.choice(len(cand), 3, replace=False)]
-        n = np.cross(p[1] - p[0], p[2] - p[0])
+        (u0, u1, u2), (v0, v1, v2) = (p[1] - p[0]).tolist(), (p[2] - p[0]).tolist()
+        n = np.array([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0])  # np.cross's
         norm = np.linalg.norm(n)
         if norm < 1e-9:
             continue
@@ -109,17 +127,29 @@ def voxel_downsample_exact(xyz: np.ndarray, num_points: int, seed: int = 0) -> n
     occupied voxels (bisection), then a seeded random choice among them."""
     if len(xyz) < num_points:
         raise ValueError(f"points: {len(xyz)} points left, fewer than num_points={num_points}")
-    lo_xyz = xyz.min(0)
+    lo_xyz, hi_xyz = column_bounds(xyz)
+
+    def keys(size: float) -> np.ndarray:
+        cells = np.floor((xyz - lo_xyz) / size).astype(np.int64)  # >= 0: row-major keys
+        # the largest cell of each axis is the extreme point's (the same operations): keys
+        # over this span sort as pack_cells' do (its shift is 0 here)
+        span = (np.floor((hi_xyz - lo_xyz) / size).astype(np.int64) + 1).tolist()
+        if not keys_fit(span):
+            return pack_cells(cells)
+        return pack_keys([cells[:, d] for d in range(cells.shape[1])], span)
 
     def voxels(size: float):
-        keys = np.floor((xyz - lo_xyz) / size).astype(np.int64)
-        _, inv, counts = np.unique(pack_cells(keys), return_inverse=True, return_counts=True)
+        _, inv, counts = np.unique(keys(size), return_inverse=True, return_counts=True)
         return inv.reshape(-1), counts
 
+    def occupied(size: float) -> int:
+        k = np.sort(keys(size))
+        return int(np.count_nonzero(k[1:] != k[:-1])) + 1
+
     # bracket the voxel size (occupied voxels fall roughly as size^-2 on surfaces), then bisect
-    hi = float(np.ptp(xyz, axis=0).max()) + 1.0
+    hi = float((hi_xyz - lo_xyz).max()) + 1.0
     lo = hi
-    while len(voxels(lo)[1]) < num_points:
+    while occupied(lo) < num_points:
         lo /= 4.0
         if lo < 1e-6:
             raise ValueError(f"points: fewer than {num_points} distinct positions")
@@ -128,7 +158,7 @@ def voxel_downsample_exact(xyz: np.ndarray, num_points: int, seed: int = 0) -> n
         if hi / lo < 1.01:
             break
         mid = np.sqrt(lo * hi)
-        if len(voxels(mid)[1]) >= num_points:
+        if occupied(mid) >= num_points:
             lo = mid
         else:
             hi = mid
@@ -197,7 +227,8 @@ def check_clouds(clouds, quantization_size: float = 0.01) -> None:
         if not np.isfinite(a).all():
             raise ValueError(f"clouds[{i}]: {int((~np.isfinite(a).all(1)).sum())} points with NaN "
                              "or Inf")
-        extent = float(np.ptp(a, axis=0).max())
+        lo, hi = column_bounds(a)
+        extent = float((hi - lo).max())
         if extent < q:
             raise ValueError(f"clouds[{i}]: all {len(a)} points lie in one cell of "
                              f"{q:g} (at {np.round(a[0].astype(float), 4).tolist()}): a degenerate "

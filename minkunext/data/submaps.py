@@ -362,14 +362,15 @@ def _accumulate(scans, members, cache: dict, world: np.ndarray, centre: np.ndarr
     """Points of the scans ``members`` in the world frame around ``centre`` (cropped, thinned)."""
     clouds = []
     for i in members:
-        if i not in cache:
-            cache[i] = _checked_scan(scans[i], i, options, skip_bad, reading)
-        pts = cache[i]
-        if pts is None:
+        if i not in cache:  # the scan in the world frame, kept for the submaps it overlaps
+            pts = _checked_scan(scans[i], i, options, skip_bad, reading)
+            cache[i] = None if pts is None else pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3]
+        if cache[i] is None:
             continue
-        xyz = pts[:, :3] @ world[i, :3, :3].T + world[i, :3, 3] - centre
+        xyz = cache[i] - centre
         if options.frame.crop is not None:  # the frame crops again; this keeps the cloud small
-            xyz = xyz[np.all(np.abs(xyz[:, :2]) <= options.frame.crop, axis=1)]
+            c = options.frame.crop
+            xyz = xyz[(np.abs(xyz[:, 0]) <= c) & (np.abs(xyz[:, 1]) <= c)]
         clouds.append(xyz)
     for i in [k for k in cache if k < members[0]]:
         del cache[i]  # scans behind the window are not needed again
