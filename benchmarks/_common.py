@@ -145,7 +145,7 @@ def open_town(town, preset: str, seed: int):
     print(f"dense GEMM 20000x256x256 fp32: {gemm_rate(20000, 256, 256):.0f} GMAC/s")
     town = Path(town)
     area = find_area(town) if (town / "synth" / "area.json").is_file() else None
-    return town, area or town_or_reuse(town, preset, seed)
+    return town, area or town_or_reuse(town, preset, seed, workers=None)
 
 
 def open_protocol(town, preset: str, seed: int, protocol=None):

@@ -11,9 +11,11 @@ from .files import PathLike
 
 
 def town_or_reuse(out: PathLike, preset: str = "demo", seed: int = 0,
-                  say: Callable[[str], None] = print, overwrite: bool = False):
-    """The Area of the synthetic town in ``out``: generated, or reused when its preset and seed
-    match (a town of others is refused unless ``overwrite``)."""
+                  say: Callable[[str], None] = print, overwrite: bool = False,
+                  workers: Optional[int] = 1):
+    """The Area of the synthetic town in ``out``: generated (by ``workers`` processes, as
+    ``generate_town``'s), or reused when its preset and seed match (a town of others is refused
+    unless ``overwrite``)."""
     out = Path(out)
     from .data.pnv.areas import find_area
     from .data.synth.generate import generate_town, synth_stats_line
@@ -29,7 +31,7 @@ def town_or_reuse(out: PathLike, preset: str = "demo", seed: int = 0,
             say(f"[1/4] using the town already generated in {out} (delete it to regenerate)")
             return area
     say(f"[1/4] generating the '{preset}' synthetic town (seed {seed}) in {out} ...")
-    st = generate_town(out, preset, seed=seed, rebuild=overwrite)
+    st = generate_town(out, preset, seed=seed, rebuild=overwrite, workers=workers)
     say(synth_stats_line(st))
     from .atomic import atomic_write_bytes
     atomic_write_bytes(marker, json.dumps(want).encode())
@@ -65,10 +67,11 @@ def train_or_reuse(root: PathLike, train_dir: PathLike, cfg, config_name: str, t
 def run_demo(out: PathLike = "minkunext-demo", preset: str = "demo", seed: int = 0,
              config: str = "demo", overrides: Sequence[str] = (),
              say: Optional[Callable[[str], None]] = print, overwrite: bool = False,
-             argv: Optional[Sequence[str]] = None) -> Dict:
+             argv: Optional[Sequence[str]] = None, workers: Optional[int] = 1) -> Dict:
     """Generate (or reuse) the town, train (or reuse) the model, evaluate every method and write
     ``out/results/`` (results.md, results.json, recall.png, matches.png; ``argv``: the command
-    line their provenance records, default this process's). Returns
+    line their provenance records, default this process's; ``workers``: the town's processes,
+    None one a CPU, as ``generate_town``'s). Returns
     ``{"status": "completed" | "interrupted", "methods": ..., "files": ...}``."""
     import dataclasses
 
@@ -88,7 +91,7 @@ def run_demo(out: PathLike = "minkunext-demo", preset: str = "demo", seed: int =
     t_start = time.perf_counter()
     out = Path(out)
     cfg = load_config(config, list(overrides))  # a bad config fails before any work
-    area = town_or_reuse(out, preset, seed, say, overwrite)
+    area = town_or_reuse(out, preset, seed, say, overwrite, workers)
     diff = difficulty_report(out, area)
     say(f"[2/4] training-free baseline: a coarse occupancy-grid descriptor gets AR@1 "
         f"{diff['occupancy_ar@1']:.1f} %; overlap of same-place submaps "

@@ -121,6 +121,7 @@ RANGES = [
     (["synth", "--out", "o", "--runs", "-2"], "--runs"),
     (["synth", "--out", "o", "--seed", "-1"], "--seed"),
     (["synth", "--out", "o", "--train-spacing", "0"], "--train-spacing"),
+    (["synth", "--out", "o", "--workers", "0"], "--workers"),
     (["embed", "x", "--out", "o.npz", "--batch-size", "0"], "--batch-size"),
     (["embed", "x", "--out", "o.npz", "--raw", "--crop", "-5"], "--crop"),
     (["evaluate", "--root", "r", "--batch-size", "-1"], "--batch-size"),

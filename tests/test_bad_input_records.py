@@ -237,6 +237,7 @@ def test_synth_frame_scale_is_recorded_checked_and_old_records_read_as_max(tmp_p
     (["--scale", "crop"], {"frame_scale": "crop"}),
     (["--scale", "30"], {"frame_scale": 30.0}),
     (["--train-spacing", "7.5", "--runs", "2"], {"train_spacing": 7.5, "runs": 2}),
+    (["--workers", "3"], {"workers": 3}),
 ])
 def test_synth_cli_passes_the_frame_and_spacing_to_the_generator(tmp_path, monkeypatch, argv,
                                                                   expected):
@@ -254,6 +255,7 @@ def test_synth_cli_passes_the_frame_and_spacing_to_the_generator(tmp_path, monke
 
     monkeypatch.setattr(gen, "generate_town", fake)
     assert main(["synth", "--out", str(tmp_path / "T"), "--preset", "tiny", *argv]) == 0
+    expected = {"workers": None, **expected}  # the CLI's default: one a CPU
     assert {k: v for k, v in seen.items() if k not in ("seed", "rebuild")} == expected
 
 

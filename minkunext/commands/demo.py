@@ -11,7 +11,7 @@ def run(args: argparse.Namespace) -> int:
     from ..demo import run_demo
     r = run_demo(args.out, preset=args.preset, seed=args.seed, config=args.config,
                  overrides=args.set or [], overwrite=args.overwrite,
-                 argv=getattr(args, "argv", None))
+                 argv=getattr(args, "argv", None), workers=None)
     return 130 if r["status"] == "interrupted" else 0
 
 

@@ -117,14 +117,15 @@ def simulate_run(cfg: SynthConfig, town, r: int, sensor) -> SimulatedRun:
 
 
 def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
-                  progress: bool = True, rebuild: bool = False, workers: Optional[int] = None,
+                  progress: bool = True, rebuild: bool = False, workers: Optional[int] = 1,
                   **overrides) -> dict:
     """Simulate every run and write the benchmark layout under ``out_root/synth``. Resumable:
     submaps already written by the same configuration are kept. A town of another
     configuration (finished or interrupted) is refused unless ``rebuild``. The configuration is
     recorded in ``synth/synth_config.json`` with ``state: building`` first and ``state: done``
     last. ``workers`` processes build runs side by side (None: :func:`default_workers`); the
-    files do not depend on it. Returns timings and counts."""
+    files do not depend on it. Workers are spawned, so a script that asks for more than one
+    calls this under ``if __name__ == "__main__":``. Returns timings and counts."""
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ValueError(f"preset: unknown {preset!r}, expected one of {sorted(PRESETS)}")
