@@ -218,10 +218,8 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
     t0 = time.perf_counter()
     if workers == 1:
         town = make_town(cfg.seed, cfg.blocks)
-        parts = (_build_run(root, area, cfg, town, r, sensors[r], frame, progress)
-                 for r in range(cfg.runs))
-        for part in parts:
-            _add(stats, part)
+        for r in range(cfg.runs):
+            _add(stats, _build_run(root, area, cfg, town, r, sensors[r], frame, progress))
     else:  # runs are independent (each seeded by the town's seed and its index)
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
