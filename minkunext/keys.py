@@ -36,6 +36,15 @@ def pack_keys(columns: Sequence[Any], span: Sequence[int], limit: int = KEY_LIMI
     return key
 
 
+def column_bounds(a):
+    """Per-column minima and maxima of a numpy [N, D] array (the values of ``min(0)`` /
+    ``max(0)``, a column at a time: numpy's axis-0 reduction of a narrow array is ~10x slower)."""
+    import numpy as np
+    cols = range(a.shape[1])
+    return (np.array([a[:, d].min() for d in cols], dtype=a.dtype),
+            np.array([a[:, d].max() for d in cols], dtype=a.dtype))
+
+
 def cell_keys(ij):
     """Integer cells [N, D] (numpy, any sign) -> int64 keys [N], equal exactly for equal rows.
     Cells are shifted to start at 0; a span too large to pack is labelled by unique rows."""
@@ -43,9 +52,8 @@ def cell_keys(ij):
     ij = np.asarray(ij, dtype=np.int64)
     if len(ij) == 0:
         return np.zeros(0, dtype=np.int64)
-    # a column at a time: numpy's axis-0 reduction of an [N, 3] array is ~10x slower
-    lo = np.array([ij[:, d].min() for d in range(ij.shape[1])], dtype=np.int64)
-    span = [int(ij[:, d].max()) - int(l) + 1 for d, l in enumerate(lo)]
+    lo, hi = column_bounds(ij)
+    span = [int(h) - int(l) + 1 for l, h in zip(lo, hi)]
     if keys_fit(span):
         rel = ij - lo
         return pack_keys([rel[:, d] for d in range(ij.shape[1])], span)
@@ -53,4 +61,4 @@ def cell_keys(ij):
     return inverse.reshape(-1).astype(np.int64)
 
 
-__all__ = ["KEY_LIMIT", "keys_fit", "pack_keys", "cell_keys"]
+__all__ = ["KEY_LIMIT", "keys_fit", "pack_keys", "column_bounds", "cell_keys"]

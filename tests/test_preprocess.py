@@ -132,7 +132,7 @@ def test_voxel_downsample_equals_a_row_unique_reference(rng):
 
 
 def test_column_bounds_equal_numpy_reductions(rng):
-    from minkunext.data.preprocess import column_bounds
+    from minkunext.keys import column_bounds
     for a in (rng.normal(0, 5, (777, 3)), rng.integers(-50, 50, (100, 2))):
         lo, hi = column_bounds(a)
         assert np.array_equal(lo, a.min(0)) and np.array_equal(hi, a.max(0))

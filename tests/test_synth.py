@@ -1,4 +1,6 @@
 """The synthetic town: geometry, ray casting, runs through the submap builder, difficulty."""
+import os
+
 import numpy as np
 import pytest
 
@@ -304,6 +306,8 @@ def test_runs_built_in_worker_processes_write_the_same_files(tmp_path):
     one = generate_town(tmp_path / "one", "tiny", progress=False, runs=2, workers=1)
     two = generate_town(tmp_path / "two", "tiny", progress=False, runs=2, workers=2)
     assert (one["workers"], two["workers"]) == (1, 2)
+    assert one["builders"] == [os.getpid()]  # built here, then in other processes
+    assert two["builders"] and os.getpid() not in two["builders"] and len(two["builders"]) <= 2
     a, b = files(tmp_path / "one"), files(tmp_path / "two")
     assert len(a) > 20 and a.keys() == b.keys()
     assert [k for k in a if a[k] != b[k]] == []

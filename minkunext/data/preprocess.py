@@ -14,17 +14,9 @@ from typing import Optional, Tuple
 import numpy as np
 
 from ..keys import cell_keys as pack_cells  # integer cells [N, D] -> int64 keys (guarded)
-from ..keys import keys_fit, pack_keys
+from ..keys import column_bounds, keys_fit, pack_keys
 
 GROUND_CELL = 2.0
-
-
-def column_bounds(xyz: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Per-column minima and maxima of [N, D] (the same values as ``min(0)`` / ``max(0)``, a
-    column at a time: numpy's axis-0 reduction of a narrow array is ~10x slower)."""
-    cols = range(xyz.shape[1])
-    return (np.array([xyz[:, d].min() for d in cols], dtype=xyz.dtype),
-            np.array([xyz[:, d].max() for d in cols], dtype=xyz.dtype))
 
 
 def _column_minima(xyz: np.ndarray, cell: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -125,7 +125,8 @@ def generate_town(out_root: PathLike, preset: Union[str, SynthConfig] = "demo",
     recorded in ``synth/synth_config.json`` with ``state: building`` first and ``state: done``
     last. ``workers`` processes build runs side by side (None: :func:`default_workers`); the
     files do not depend on it. Workers are spawned, so a script that asks for more than one
-    calls this under ``if __name__ == "__main__":``. Returns timings and counts."""
+    calls this under ``if __name__ == "__main__":``. Returns timings, counts and ``builders``
+    (the ids of the processes that built runs)."""
     if isinstance(preset, str):
         if preset not in PRESETS:
             raise ValueError(f"preset: unknown {preset!r}, expected one of {sorted(PRESETS)}")
@@ -214,7 +215,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
               frame: SubmapFrame, progress: bool, workers: int) -> dict:
     atomic_write_bytes(base / "area.json", area_to_json(area))
     stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
-             "train_submaps": 0, "rebuilt": 0}
+             "train_submaps": 0, "rebuilt": 0, "builders": set()}
     t0 = time.perf_counter()
     if workers == 1:
         town = make_town(cfg.seed, cfg.blocks)
@@ -235,6 +236,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
                     bar.update(1)
     stats["wall_s"] = time.perf_counter() - t0
     stats["workers"] = workers
+    stats["builders"] = sorted(stats["builders"])  # ids of the processes that built runs
     stats["rays_per_s"] = stats["rays"] / max(stats["sim_s"], 1e-9)
     stats["scans_per_s"] = stats["scans"] / max(stats["sim_s"], 1e-9)
     stats["area"] = area
@@ -243,7 +245,10 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
 
 def _add(stats: dict, part: dict) -> None:
     for k, v in part.items():
-        stats[k] += v
+        if k == "builder":
+            stats["builders"].add(v)
+        else:
+            stats[k] += v
 
 
 def _build_run_job(root: Path, area: Area, cfg: SynthConfig, r: int, frame: SubmapFrame) -> dict:
@@ -260,7 +265,7 @@ def _build_run(root: Path, area: Area, cfg: SynthConfig, town, r: int, sensor,
     sim = simulate_run(cfg, town, r, sensor)
     t1 = time.perf_counter()
     out = {"rays": sim.rays, "scans": len(sim.poses), "sim_s": t1 - t0, "test_submaps": 0,
-           "train_submaps": 0, "rebuilt": 0}
+           "train_submaps": 0, "rebuilt": 0, "builder": os.getpid()}
     memo: dict = {}
     for subdir, csv_name, spacing, key in (
             (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
