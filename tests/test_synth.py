@@ -107,7 +107,10 @@ def test_bench_preset_is_big_enough_to_tell_methods_apart():
     assert cfg.runs >= 8 and sorted(plan) == ["pushbroom", "spinning"]
     same = plan["spinning"]  # the same-sensor protocol's evaluation and training sets
     assert same["queries"] >= 600 and same["train_usable"] >= 2000
-    assert plan["pushbroom"]["queries"] >= 600  # (its training set: 1,638 measured, see README)
+    assert plan["pushbroom"]["queries"] >= 600
+    # the plan over-counts push-broom training submaps (crossings are skipped: 3,380 generated
+    # for 4,590 planned, docs/results.md): 3,000 planned keeps more than 2,000 generated
+    assert plan["pushbroom"]["train_usable"] >= 3000
     # each sensor drives both directions (the test rectangles treat them differently)
     for s in ("spinning", "pushbroom"):
         assert {r % 2 for r in range(cfg.runs) if run_sensor(cfg, r) == s} == {0, 1}

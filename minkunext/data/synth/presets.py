@@ -36,7 +36,9 @@ PRESETS: Dict[str, SynthConfig] = {
                         train_spacing=2.5),
     "full": SynthConfig(blocks=6, runs=20, beams=64, azimuths=1800, scan_spacing=1.0),
     # enough queries to tell methods apart, and runs of both sensors (two of each in turn, so
-    # that each sensor drives both directions) for the cross-sensor protocols
+    # that each sensor drives both directions) for the cross-sensor protocols; training
+    # submaps every 5 m: at 10 m the training set, not the network, held recall (docs/results.md)
     "bench": SynthConfig(blocks=6, runs=16, beams=32, azimuths=720, scan_spacing=4.0,
+                         train_spacing=5.0,
                          sensors=("spinning", "spinning", "pushbroom", "pushbroom")),
 }
