@@ -3,7 +3,7 @@ preprocessing, with one overflow guard. Works on numpy arrays and torch tensors 
 neither)."""
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Sequence, Tuple
 
 KEY_LIMIT = 1 << 62  # keys stay below this (headroom for key offsets in int64)
 
@@ -36,7 +36,7 @@ def pack_keys(columns: Sequence[Any], span: Sequence[int], limit: int = KEY_LIMI
     return key
 
 
-def column_bounds(a):
+def column_bounds(a: Any) -> Tuple[Any, Any]:
     """Per-column minima and maxima of a numpy [N, D] array (the values of ``min(0)`` /
     ``max(0)``, a column at a time: numpy's axis-0 reduction of a narrow array is ~10x slower)."""
     import numpy as np

@@ -215,7 +215,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
               frame: SubmapFrame, progress: bool, workers: int) -> dict:
     atomic_write_bytes(base / "area.json", area_to_json(area))
     stats = {"rays": 0, "scans": 0, "sim_s": 0.0, "prep_s": 0.0, "test_submaps": 0,
-             "train_submaps": 0, "rebuilt": 0, "builders": set()}
+             "train_submaps": 0, "rebuilt": 0, "builders": []}
     t0 = time.perf_counter()
     if workers == 1:
         town = make_town(cfg.seed, cfg.blocks)
@@ -236,7 +236,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
                     bar.update(1)
     stats["wall_s"] = time.perf_counter() - t0
     stats["workers"] = workers
-    stats["builders"] = sorted(stats["builders"])  # ids of the processes that built runs
+    stats["builders"] = sorted(set(stats["builders"]))  # ids of the processes that built runs
     stats["rays_per_s"] = stats["rays"] / max(stats["sim_s"], 1e-9)
     stats["scans_per_s"] = stats["scans"] / max(stats["sim_s"], 1e-9)
     stats["area"] = area
@@ -245,10 +245,7 @@ def _generate(root: Path, base: Path, cfg: SynthConfig, area: Area, sensors: dic
 
 def _add(stats: dict, part: dict) -> None:
     for k, v in part.items():
-        if k == "builder":
-            stats["builders"].add(v)
-        else:
-            stats[k] += v
+        stats[k] += v
 
 
 def _build_run_job(root: Path, area: Area, cfg: SynthConfig, r: int, frame: SubmapFrame) -> dict:
@@ -265,7 +262,7 @@ def _build_run(root: Path, area: Area, cfg: SynthConfig, town, r: int, sensor,
     sim = simulate_run(cfg, town, r, sensor)
     t1 = time.perf_counter()
     out = {"rays": sim.rays, "scans": len(sim.poses), "sim_s": t1 - t0, "test_submaps": 0,
-           "train_submaps": 0, "rebuilt": 0, "builder": os.getpid()}
+           "train_submaps": 0, "rebuilt": 0, "builders": [os.getpid()]}
     memo: dict = {}
     for subdir, csv_name, spacing, key in (
             (SUBMAP_DIR, LOCATIONS_CSV, cfg.test_spacing, "test"),
