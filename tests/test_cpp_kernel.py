@@ -102,3 +102,43 @@ def test_fp32_layer_without_blas_equals_float64_reference(case, fuse_all, monkey
     monkeypatch.setattr(cpp, "BLAS_MIN_K", 0)
     monkeypatch.setattr(cpp, "WEIGHT_GRAD_BLAS", False)
     _check(case, torch.float32, fuse_all, 1e-5)
+
+
+
+_NEEDS_AMX = pytest.mark.skipif(not cpp.amx_bf16(), reason="no bf16 matrix units (AMX) on this CPU")
+
+
+@_NEEDS_AMX
+@pytest.mark.parametrize("case", CASES[2:7], ids=["gathered", "two-tiles", "long-reduction",
+                                                  "strided", "transposed"])
+def test_bf16_on_amx_is_one_rounding_from_float64(case, fuse_all, monkeypatch):
+    """The AMX path (packed bf16 panels), whole and partial blocks: within bf16 of float64."""
+    monkeypatch.setattr(cpp, "_block", lambda cin: 32)
+    _check(case, torch.bfloat16, fuse_all, 2e-2)
+
+
+@_NEEDS_AMX
+@pytest.mark.parametrize("cin,cout", [(8, 24), (32, 300), (64, 64)])
+def test_amx_path_rounds_the_weights_to_bf16(cin, cout):
+    """Called directly with fp32 weights that bf16 cannot hold: the AMX path gives the
+    fp32-conversion path's result for the bf16-rounded weights, not for the weights given (so
+    the flag selects a different computation, and that computation is right)."""
+    g = torch.Generator().manual_seed(0)
+    rows, k = 700, 27
+    table = torch.randint(-1, rows, (rows, k), generator=g, dtype=torch.int32)
+    table[:, 13] = torch.arange(rows, dtype=torch.int32)
+    ident = torch.zeros(k, dtype=torch.bool)
+    ident[13] = True
+    src = torch.randn(rows, cin, generator=g).bfloat16()
+    w = torch.randn(k, cin, cout, generator=g)
+    bias = torch.randn(cout, generator=g)
+    mod = cpp.load()
+
+    def run(weight, amx):
+        return mod.gather_gemm(table, ident, src, weight, bias, 128, 256, cpp.BLAS_MIN_K,
+                               amx).double()
+    amx = run(w, True)
+    rounded = run(w.bfloat16().float(), False)
+    plain = run(w, False)
+    assert float((amx - rounded).abs().max() / rounded.abs().max()) <= 8e-3
+    assert float((amx - rounded).abs().mean()) < 0.2 * float((plain - rounded).abs().mean())

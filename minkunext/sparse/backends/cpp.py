@@ -34,6 +34,9 @@ WEIGHT_CHUNK = 256  # pairs per weight-gradient GEMM
 # least BLAS_MIN_K channels, and every weight-gradient GEMM; 0: ATen's brgemm throughout.
 BLAS_MIN_K = 128
 WEIGHT_GRAD_BLAS = True
+# bf16 on the CPU's matrix units (AMX) where it has them: weights rounded to bf16 and packed,
+# rows kept in bf16; False: bf16 rows are computed in fp32 (every CPU).
+AMX = True
 
 
 def cache_dir() -> Path:
@@ -95,6 +98,11 @@ def failure() -> Optional[str]:
     return _failed
 
 
+def amx_bf16() -> bool:
+    """Whether the kernel runs bf16 on this CPU's matrix units (False where it cannot be built)."""
+    return load() is not None and bool(_module.amx_bf16())
+
+
 def _block(cin: int) -> int:
     return 128 if cin <= 64 else 256
 
@@ -144,7 +152,7 @@ class CppBackend:
         out_t, _, ident, _ = neighbour_tables(kmap)
         b = torch.empty(0) if bias is None else bias.reshape(-1).float().contiguous()
         return _module.gather_gemm(out_t, ident, feats.contiguous(), weight.float().contiguous(),
-                                   b, _block(weight.shape[1]), _TILE, BLAS_MIN_K)
+                                   b, _block(weight.shape[1]), _TILE, BLAS_MIN_K, AMX)
 
     def backward(self, grad_out: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor,
                  kmap: KernelMap, need_x: bool, need_w: bool,
@@ -157,9 +165,9 @@ class CppBackend:
         if need_x:
             wt = weight.float().transpose(1, 2).contiguous()
             grad_x = _module.gather_gemm(in_t, ident, grad_out, wt, torch.empty(0),
-                                         _block(weight.shape[2]), _TILE, BLAS_MIN_K)
+                                         _block(weight.shape[2]), _TILE, BLAS_MIN_K, AMX)
         if need_w:
             grad_w = _module.weight_grad(kmap.in_idx, kmap.out_idx, bounds, feats.contiguous(),
-                                         grad_out, WEIGHT_CHUNK, WEIGHT_GRAD_BLAS
+                                         grad_out, WEIGHT_CHUNK, WEIGHT_GRAD_BLAS, AMX
                                          ).to(weight_dtype)
         return grad_x, grad_w

@@ -155,6 +155,153 @@ void gather_gemm_impl(const int32_t* table, const bool* ident, const T* src, con
   });
 }
 
+// bf16 on a CPU with bf16 matrix units (AMX; ATen's cpublas::could_pack): the weights rounded
+// to bf16 and packed (VNNI) in panels of kPanel columns, the gathered rows kept in bf16, each
+// panel's products summed in fp32 by brgemm; otherwise as gather_gemm_impl. cin must be even.
+constexpr int64_t kPanel = 64;  // the widest packed B of oneDNN's brgemm ukernel
+
+inline bool amx_bf16() { return at::native::cpublas::could_pack(at::kBFloat16); }
+
+// B [k, n] (ld ldb, n <= kPanel) packed for bf16 brgemm into dst [k * kPanel]
+inline void pack_panel(int64_t k, int64_t n, const at::BFloat16* B, int64_t ldb,
+                       at::BFloat16* dst) {
+  at::native::cpublas::pack(k, n, ldb, kPanel, at::kBFloat16, at::kBFloat16, B, dst);
+}
+
+// C[m, :n] (ld ldc) = (add ? C : 0) + A[m, k] (ld lda) @ the packed panels of B (n columns)
+inline void panel_gemm(int64_t m, int64_t n, int64_t k, const at::BFloat16* A, int64_t lda,
+                       const at::BFloat16* packed, float* C, int64_t ldc, bool add) {
+  for (int64_t p = 0; p * kPanel < n; ++p) {
+    const int64_t np = std::min(kPanel, n - p * kPanel);
+    at::native::cpublas::brgemm(m, np, k, lda, kPanel, ldc, add, A, packed + p * k * kPanel,
+                                C + p * kPanel, true);
+  }
+}
+
+void gather_gemm_amx(const int32_t* table, const bool* ident, const at::BFloat16* src,
+                     const float* w, const float* bias, at::BFloat16* out, int64_t rows,
+                     int64_t K, int64_t cin, int64_t cout, int64_t block, int64_t tile) {
+  tile = std::max(kPanel, tile / kPanel * kPanel);
+  const int64_t nblocks = (rows + block - 1) / block, ntiles = (cout + tile - 1) / tile;
+  const int64_t npanels = (cout + kPanel - 1) / kPanel, nitems = nblocks * ntiles;
+  // offset k, panel p: the packed [cin, kPanel] at wp[(k * npanels + p) * cin * kPanel]
+  std::vector<at::BFloat16> wp(K * npanels * cin * kPanel);
+  at::parallel_for(0, K * npanels, 1, [&](int64_t s0, int64_t s1) {
+    std::vector<at::BFloat16> tmp(cin * kPanel);
+    for (int64_t q = s0; q < s1; ++q) {
+      const int64_t k = q / npanels, c0 = (q % npanels) * kPanel;
+      const int64_t nt = std::min(kPanel, cout - c0);
+      for (int64_t i = 0; i < cin; ++i)
+        for (int64_t c = 0; c < nt; ++c)
+          tmp[i * kPanel + c] = static_cast<at::BFloat16>(w[(k * cin + i) * cout + c0 + c]);
+      pack_panel(cin, nt, tmp.data(), kPanel, &wp[q * cin * kPanel]);
+    }
+  });
+  std::atomic<int64_t> next{0};
+  const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nitems));
+  at::parallel_for(0, nthreads, 1, [&](int64_t, int64_t) {
+    std::vector<float> acc(block * tile), prod(block * tile);
+    std::vector<at::BFloat16> a(block * cin);
+    std::vector<int32_t> local(block);
+    for (int64_t it = next++; it < nitems; it = next++) {
+      const int64_t b = it / ntiles, t = it % ntiles, c0 = t * tile;
+      const int64_t nt = std::min(tile, cout - c0), p0 = c0 / kPanel;
+      const int64_t s = b * block, e = std::min(rows, s + block), n = e - s;
+      for (int64_t j = 0; j < n; ++j) {
+        if (bias != nullptr) std::memcpy(&acc[j * nt], bias + c0, nt * sizeof(float));
+        else std::fill(&acc[j * nt], &acc[j * nt] + nt, 0.f);
+      }
+      for (int64_t k = 0; k < K; ++k) {
+        const at::BFloat16* wk = &wp[(k * npanels + p0) * cin * kPanel];
+        if (ident[k]) {  // rows s..e onto themselves
+          panel_gemm(n, nt, cin, src + s * cin, cin, wk, acc.data(), nt, true);
+          continue;
+        }
+        int64_t m = 0;
+        for (int64_t j = 0; j < n; ++j) {
+          const int32_t r = table[(s + j) * K + k];
+          if (r < 0) continue;
+          std::memcpy(&a[m * cin], src + static_cast<int64_t>(r) * cin,
+                      cin * sizeof(at::BFloat16));
+          local[m++] = static_cast<int32_t>(j);
+        }
+        if (m == 0) continue;
+        if (m == n) {  // every row of the block, in order: accumulate in place
+          panel_gemm(n, nt, cin, a.data(), cin, wk, acc.data(), nt, true);
+          continue;
+        }
+        const int64_t mp = std::min(pad_rows(m), block);  // fewer distinct shapes
+        std::fill(a.begin() + m * cin, a.begin() + mp * cin, at::BFloat16(0.f));
+        panel_gemm(mp, nt, cin, a.data(), cin, wk, prod.data(), nt, false);
+        for (int64_t i = 0; i < m; ++i) {
+          float* dst = &acc[local[i] * nt];
+          const float* p = &prod[i * nt];
+          for (int64_t c = 0; c < nt; ++c) dst[c] += p[c];
+        }
+      }
+      for (int64_t j = 0; j < n; ++j) {
+        at::BFloat16* o = out + (s + j) * cout + c0;
+        const float* q = &acc[j * nt];
+        for (int64_t c = 0; c < nt; ++c) o[c] = static_cast<at::BFloat16>(q[c]);
+      }
+    }
+    at::native::cpublas::brgemm_release(true);
+  });
+}
+
+// grad_w[k] += X^T G over the pairs of offset k, bf16 on AMX: X^T [cin, m] gathered transposed,
+// G [m, cout] gathered and packed a chunk at a time; per-thread fp32 sums.
+void weight_grad_amx(const int64_t* in_idx, const int64_t* out_idx, const int64_t* bounds,
+                     const at::BFloat16* src, const at::BFloat16* grad, float* gw, int64_t K,
+                     int64_t cin, int64_t cout, int64_t chunk) {
+  std::vector<std::pair<int64_t, int64_t>> items;  // (offset, first pair)
+  for (int64_t k = 0; k < K; ++k)
+    for (int64_t p = bounds[k]; p < bounds[k + 1]; p += chunk) items.emplace_back(k, p);
+  const int64_t nitems = static_cast<int64_t>(items.size());
+  if (nitems == 0) return;
+  const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nitems));
+  const int64_t npanels = (cout + kPanel - 1) / kPanel, ldg = padded_ld(cout);
+  std::vector<std::vector<float>> partial(nthreads);
+  std::atomic<int64_t> next{0}, slot{0};
+  at::parallel_for(0, nthreads, 1, [&](int64_t, int64_t) {
+    const int64_t me = slot++;
+    std::vector<float>& part = partial[me];
+    part.assign(K * cin * ldg, 0.f);
+    const int64_t cp = pad_rows(chunk), ldx = padded_ld(cp);
+    std::vector<at::BFloat16> xt(cin * ldx), g(cp * cout), gp(npanels * cp * kPanel);
+    for (int64_t it = next++; it < nitems; it = next++) {
+      const int64_t k = items[it].first, p0 = items[it].second;
+      const int64_t m = std::min(chunk, bounds[k + 1] - p0), mp = pad_rows(m);
+      for (int64_t j = 0; j < m; ++j) {
+        const at::BFloat16* xr = src + in_idx[p0 + j] * cin;
+        for (int64_t c = 0; c < cin; ++c) xt[c * ldx + j] = xr[c];
+        std::memcpy(&g[j * cout], grad + out_idx[p0 + j] * cout, cout * sizeof(at::BFloat16));
+      }
+      for (int64_t c = 0; c < cin; ++c)
+        std::fill(&xt[c * ldx + m], &xt[c * ldx + mp], at::BFloat16(0.f));
+      std::fill(g.begin() + m * cout, g.begin() + mp * cout, at::BFloat16(0.f));
+      for (int64_t p = 0; p < npanels; ++p)
+        pack_panel(mp, std::min(kPanel, cout - p * kPanel), &g[p * kPanel], cout,
+                   &gp[p * mp * kPanel]);
+      float* pk = &part[k * cin * ldg];
+      for (int64_t p = 0; p < npanels; ++p)
+        at::native::cpublas::brgemm(cin, std::min(kPanel, cout - p * kPanel), mp, ldx, kPanel,
+                                    ldg, true, xt.data(), &gp[p * mp * kPanel], pk + p * kPanel,
+                                    true);
+    }
+    at::native::cpublas::brgemm_release(true);
+  });
+  const int64_t used = slot.load();
+  at::parallel_for(0, K * cin, 64, [&](int64_t s, int64_t e) {
+    for (int64_t r = s; r < e; ++r)
+      for (int64_t c = 0; c < cout; ++c) {
+        float v = 0.f;
+        for (int64_t t = 0; t < used; ++t) v += partial[t][r * ldg + c];
+        gw[r * cout + c] = v;
+      }
+  });
+}
+
 template <typename T>
 void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64_t* bounds,
                       const T* src, const T* grad, float* gw, int64_t K, int64_t cin,
@@ -227,7 +374,7 @@ void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64
 // out [rows, cout] in src's dtype; w fp32 [K, cin, cout]; bias fp32 [cout] or empty.
 torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tensor src,
                           torch::Tensor w, torch::Tensor bias, int64_t block,
-                          int64_t tile, int64_t blas_min_k) {
+                          int64_t tile, int64_t blas_min_k, bool use_amx) {
   TORCH_CHECK(table.dtype() == torch::kInt32 && table.is_contiguous() && table.dim() == 2,
               "table: contiguous int32 [rows, K]");
   TORCH_CHECK(w.dtype() == torch::kFloat32 && w.is_contiguous() && w.dim() == 3, "w: fp32 [K, cin, cout]");
@@ -240,6 +387,13 @@ torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tenso
   auto out = torch::empty({rows, cout}, src.options());
   const float* b = bias.numel() ? bias.data_ptr<float>() : nullptr;
   if (rows == 0) return out;
+  if (use_amx && src.scalar_type() == at::kBFloat16 && cin > kDirect && cin % 2 == 0 &&
+      amx_bf16()) {
+    gather_gemm_amx(table.data_ptr<int32_t>(), ident.data_ptr<bool>(),
+                    src.data_ptr<at::BFloat16>(), w.data_ptr<float>(), b,
+                    out.data_ptr<at::BFloat16>(), rows, K, cin, cout, block, tile);
+    return out;
+  }
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, src.scalar_type(), "gather_gemm", [&] {
     gather_gemm_impl<scalar_t>(table.data_ptr<int32_t>(), ident.data_ptr<bool>(),
                                src.data_ptr<scalar_t>(), w.data_ptr<float>(), b,
@@ -251,7 +405,8 @@ torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tenso
 
 // fp32 [K, cin, cout]; pairs grouped by offset (bounds [K + 1]).
 torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Tensor bounds,
-                          torch::Tensor src, torch::Tensor grad, int64_t chunk, bool blas) {
+                          torch::Tensor src, torch::Tensor grad, int64_t chunk, bool blas,
+                          bool use_amx) {
   TORCH_CHECK(in_idx.dtype() == torch::kInt64 && out_idx.dtype() == torch::kInt64 &&
               bounds.dtype() == torch::kInt64, "indices: int64");
   TORCH_CHECK(src.is_contiguous() && grad.is_contiguous() && src.scalar_type() == grad.scalar_type(),
@@ -260,6 +415,13 @@ torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Te
               src.scalar_type() == at::kHalf, "src: fp32, bf16 or fp16");
   const int64_t K = bounds.numel() - 1, cin = src.size(1), cout = grad.size(1);
   auto gw = torch::zeros({K, cin, cout}, src.options().dtype(torch::kFloat32));
+  if (use_amx && src.scalar_type() == at::kBFloat16 && cin > kDirect && cin % 2 == 0 &&
+      amx_bf16()) {
+    weight_grad_amx(in_idx.data_ptr<int64_t>(), out_idx.data_ptr<int64_t>(),
+                    bounds.data_ptr<int64_t>(), src.data_ptr<at::BFloat16>(),
+                    grad.data_ptr<at::BFloat16>(), gw.data_ptr<float>(), K, cin, cout, chunk);
+    return gw;
+  }
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, src.scalar_type(), "weight_grad", [&] {
     weight_grad_impl<scalar_t>(in_idx.data_ptr<int64_t>(), out_idx.data_ptr<int64_t>(),
                                bounds.data_ptr<int64_t>(), src.data_ptr<scalar_t>(),
@@ -272,4 +434,5 @@ torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Te
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gather_gemm", &gather_gemm, "output-stationary gather-GEMM (forward / input gradient)");
   m.def("weight_grad", &weight_grad, "weight gradient of a sparse convolution");
+  m.def("amx_bf16", &amx_bf16, "whether bf16 runs on the CPU's matrix units (packed brgemm)");
 }
