@@ -119,13 +119,13 @@ def test_network_descriptors_and_gradients_equal_torch_fp32():
     assert float((g_c - g_t).abs().max() / g_t.abs().max()) <= 1e-4
 
 
-def _layer_pass(backend: str, dtype=None):
+def _layer_pass(backend: str, dtype=None, cin: int = 32, cout: int = 48):
     from minkunext.sparse import Conv3d
     torch.manual_seed(0)
     x = collate(street_batch(3, 1024, seed=5), 0.02)
-    feats = torch.randn(x.feats.shape[0], 32)
+    feats = torch.randn(x.feats.shape[0], cin)
     feats = (feats.double() if dtype is None else feats).requires_grad_(True)
-    conv = Conv3d(32, 48, 3)
+    conv = Conv3d(cin, cout, 3)
     if dtype is None:
         conv = conv.double()
     xs = type(x).from_set(x.cset, feats)
@@ -170,3 +170,45 @@ def test_cpp_fuses_the_stem_and_narrow_k3_and_leaves_the_rest_to_torch():
     fused = {name: cpp._fused(w, km) for name, (km, w) in maps.items()}
     assert fused == {"k3": True, "k3 64->256": True, "k3 128->256": False, "k1": False,
                      "down": False, "up": False, "stem": True}
+
+
+def test_cpp_routes_bf16_on_amx_by_op_and_gemm_shape(monkeypatch):
+    """bf16 on AMX: forward and input gradient of k3 layers whose gathered GEMM is at most
+    192 x 768 weights with at most 512 inputs; weight gradients, the stem, k1, strided and
+    transposed layers on torch. fp32 keeps its routing."""
+    from minkunext.sparse import Conv3d
+    from minkunext.sparse.kernel_map import build_kernel_map
+    monkeypatch.setattr(cpp, "amx_bf16", lambda: True)
+    x = collate(street_batch(2, 512, seed=2), 0.02)
+    k3 = build_kernel_map(x.cset, x.cset, 3, 1, False)
+    k5 = build_kernel_map(x.cset, x.cset, 5, 1, False)
+
+    def ops(cin, cout, km=k3, k=3, dtype=torch.bfloat16):
+        w = Conv3d(cin, cout, k).weight
+        return tuple(cpp._fused(w, km, op, dtype) for op in ("fwd", "dx", "dw"))
+    assert ops(64, 256) == (True, True, False)
+    assert ops(192, 768) == (True, False, False)  # its input gradient reduces over 768
+    assert ops(768, 192) == (False, True, False)
+    assert ops(256, 1024) == (False, False, False)
+    assert ops(1, 32, k5, 5) == (False, False, False)  # the stem
+    assert ops(1, 32, k5, 5, torch.float32) == (True, True, True)
+    assert ops(192, 768, dtype=torch.float32) == (False, False, False)
+    monkeypatch.setattr(cpp, "AMX", False)
+    assert ops(64, 256) == (True, True, True)
+
+
+@needs_cpp
+@pytest.mark.parametrize("cin,cout", [(192, 768), (768, 192)])
+def test_bf16_routed_by_op_is_as_near_float64_as_torch_bf16(cin, cout, monkeypatch):
+    """The AMX routing (forward on the kernel, a gradient on torch, or the reverse) gives each
+    gradient from the op that ran it: as near float64 as torch's bf16 (any CPU: without AMX the
+    kernel computes bf16 in fp32)."""
+    monkeypatch.setattr(cpp, "amx_bf16", lambda: True)
+    ref = _layer_pass("torch", None, cin, cout)
+    cpp_bf16 = _layer_pass("cpp", torch.bfloat16, cin, cout)
+    torch_bf16 = _layer_pass("torch", torch.bfloat16, cin, cout)
+    for r, c, t, what in zip(ref, cpp_bf16, torch_bf16, ("output", "input grad", "weight grad")):
+        err_c = float((c - r).abs().max() / r.abs().max())
+        err_t = float((t - r).abs().max() / r.abs().max())
+        assert err_c <= 2e-2, (what, err_c)
+        assert err_c <= 1.5 * err_t + 1e-3, (what, err_c, err_t)

@@ -116,19 +116,38 @@ FUSE_DIRECT = True  # ... which runs them (the stem) instead of torch's dense ta
 FUSE_MAX_MACS = 64 * 256  # k3 layers of at most cin x cout weights an offset run fused
 
 
-def _fused(weight: torch.Tensor, kmap: KernelMap) -> bool:
-    """Layers the fused kernel runs: inputs of at most DIRECT_CIN channels (the stem) and the k3
-    layers of at most FUSE_MAX_MACS weights a offset (the fine, narrow ones: 32->128, 128->32,
-    64->256). The wide k3 layers, k1 layers (one GEMM, nothing to fuse), strided downsampling
-    and upsampling run on torch, which was as fast or faster on them (docs/performance.md)."""
+def _fused(weight: torch.Tensor, kmap: KernelMap, op: str = "fwd",
+           dtype: torch.dtype = torch.float32) -> bool:
+    """Whether the fused kernel runs ``op`` (``fwd``, ``dx``: the input gradient, ``dw``: the
+    weight gradient) of a layer computed in ``dtype``; the rest runs on torch, which was as fast
+    or faster there (docs/performance.md). fp32 (and bf16 without AMX): every op of the stem
+    (inputs of at most DIRECT_CIN channels) and of the k3 layers of at most FUSE_MAX_MACS weights
+    an offset (32->128, 128->32, 64->256). bf16 on AMX: see ``_fused_amx``."""
     k, cin, cout = weight.shape
     if kmap.num_pairs == 0:
         return False
+    if dtype == torch.bfloat16 and AMX and not FUSE_ALL and amx_bf16():
+        return _fused_amx(k, cin, cout, op)
     if FUSE_DIRECT and k > 1 and cin <= DIRECT_CIN:
         return True
     if limits._uses_table(weight):
         return False
     return FUSE_ALL or (k == 27 and cin * cout <= FUSE_MAX_MACS)
+
+
+AMX_MAX_MACS = 192 * 768  # bf16 on AMX: k3 gathered GEMMs of at most this many weights ...
+AMX_MAX_CIN = 512  # ... and at most this many input channels run fused
+
+
+def _fused_amx(k: int, cin: int, cout: int, op: str) -> bool:
+    """bf16 on AMX: the forward and input gradient of the k3 layers whose gathered GEMM (cin ->
+    cout forward, cout -> cin for the input gradient) has at most AMX_MAX_MACS weights and
+    AMX_MAX_CIN inputs; the weight gradient, the stem, k1, strided and transposed layers on torch
+    (its bf16 GEMMs were faster on them)."""
+    if k != 27 or op == "dw":
+        return False
+    gin = cin if op == "fwd" else cout
+    return cin * cout <= AMX_MAX_MACS and gin <= AMX_MAX_CIN
 
 
 class CppBackend:
@@ -147,7 +166,7 @@ class CppBackend:
 
     def forward(self, feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap,
                 bias: Optional[torch.Tensor]) -> torch.Tensor:
-        if not _fused(weight, kmap):
+        if not _fused(weight, kmap, "fwd", feats.dtype):
             return self.fallback.forward(feats, weight, kmap, bias)
         out_t, _, ident, _ = neighbour_tables(kmap)
         b = torch.empty(0) if bias is None else bias.reshape(-1).float().contiguous()
@@ -157,16 +176,22 @@ class CppBackend:
     def backward(self, grad_out: torch.Tensor, feats: torch.Tensor, weight: torch.Tensor,
                  kmap: KernelMap, need_x: bool, need_w: bool,
                  weight_dtype: torch.dtype) -> Tuple[Optional[torch.Tensor], Optional[torch.Tensor]]:
-        if not _fused(weight, kmap):
+        fx = need_x and _fused(weight, kmap, "dx", grad_out.dtype)
+        fw = need_w and _fused(weight, kmap, "dw", grad_out.dtype)
+        if not (fx or fw):
             return self.fallback.backward(grad_out, feats, weight, kmap, need_x, need_w,
                                           weight_dtype)
-        _, in_t, ident, bounds = neighbour_tables(kmap)
         grad_x = grad_w = None
-        if need_x:
+        if need_x and not fx or need_w and not fw:  # the ops the kernel leaves to torch
+            grad_x, grad_w = self.fallback.backward(grad_out, feats, weight, kmap,
+                                                    need_x and not fx, need_w and not fw,
+                                                    weight_dtype)
+        _, in_t, ident, bounds = neighbour_tables(kmap)
+        if fx:
             wt = weight.float().transpose(1, 2).contiguous()
             grad_x = _module.gather_gemm(in_t, ident, grad_out, wt, torch.empty(0),
                                          _block(weight.shape[2]), _TILE, BLAS_MIN_K, AMX)
-        if need_w:
+        if fw:
             grad_w = _module.weight_grad(kmap.in_idx, kmap.out_idx, bounds, feats.contiguous(),
                                          grad_out, WEIGHT_CHUNK, WEIGHT_GRAD_BLAS, AMX
                                          ).to(weight_dtype)
