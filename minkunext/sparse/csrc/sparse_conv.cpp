@@ -249,14 +249,22 @@ void gather_gemm_amx(const int32_t* table, const bool* ident, const at::BFloat16
   });
 }
 
+// The weight gradient's work items: (offset, first pair) of each run of at most `chunk` pairs
+// of every offset's pairs bounds[k] .. bounds[k + 1].
+inline std::vector<std::pair<int64_t, int64_t>> pair_chunks(const int64_t* bounds, int64_t K,
+                                                            int64_t chunk) {
+  std::vector<std::pair<int64_t, int64_t>> items;
+  for (int64_t k = 0; k < K; ++k)
+    for (int64_t p = bounds[k]; p < bounds[k + 1]; p += chunk) items.emplace_back(k, p);
+  return items;
+}
+
 // grad_w[k] += X^T G over the pairs of offset k, bf16 on AMX: X^T [cin, m] gathered transposed,
 // G [m, cout] gathered and packed a chunk at a time; per-thread fp32 sums.
 void weight_grad_amx(const int64_t* in_idx, const int64_t* out_idx, const int64_t* bounds,
                      const at::BFloat16* src, const at::BFloat16* grad, float* gw, int64_t K,
                      int64_t cin, int64_t cout, int64_t chunk) {
-  std::vector<std::pair<int64_t, int64_t>> items;  // (offset, first pair)
-  for (int64_t k = 0; k < K; ++k)
-    for (int64_t p = bounds[k]; p < bounds[k + 1]; p += chunk) items.emplace_back(k, p);
+  const auto items = pair_chunks(bounds, K, chunk);
   const int64_t nitems = static_cast<int64_t>(items.size());
   if (nitems == 0) return;
   const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nitems));
@@ -306,9 +314,7 @@ template <typename T>
 void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64_t* bounds,
                       const T* src, const T* grad, float* gw, int64_t K, int64_t cin,
                       int64_t cout, int64_t chunk, bool blas) {
-  std::vector<std::pair<int64_t, int64_t>> items;  // (offset, first pair)
-  for (int64_t k = 0; k < K; ++k)
-    for (int64_t p = bounds[k]; p < bounds[k + 1]; p += chunk) items.emplace_back(k, p);
+  const auto items = pair_chunks(bounds, K, chunk);
   const int64_t nitems = static_cast<int64_t>(items.size());
   if (nitems == 0) return;
   const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nitems));
