@@ -259,6 +259,19 @@ inline std::vector<std::pair<int64_t, int64_t>> pair_chunks(const int64_t* bound
   return items;
 }
 
+// gw [rows, cout] = the sum of the first `used` per-thread partial sums (each [rows, ldg])
+inline void sum_partials(const std::vector<std::vector<float>>& partial, int64_t used,
+                         int64_t rows, int64_t cout, int64_t ldg, float* gw) {
+  at::parallel_for(0, rows, 64, [&](int64_t s, int64_t e) {
+    for (int64_t r = s; r < e; ++r)
+      for (int64_t c = 0; c < cout; ++c) {
+        float v = 0.f;
+        for (int64_t t = 0; t < used; ++t) v += partial[t][r * ldg + c];
+        gw[r * cout + c] = v;
+      }
+  });
+}
+
 // grad_w[k] += X^T G over the pairs of offset k, bf16 on AMX: X^T [cin, m] gathered transposed,
 // G [m, cout] gathered and packed a chunk at a time; per-thread fp32 sums.
 void weight_grad_amx(const int64_t* in_idx, const int64_t* out_idx, const int64_t* bounds,
@@ -299,15 +312,7 @@ void weight_grad_amx(const int64_t* in_idx, const int64_t* out_idx, const int64_
     }
     at::native::cpublas::brgemm_release(true);
   });
-  const int64_t used = slot.load();
-  at::parallel_for(0, K * cin, 64, [&](int64_t s, int64_t e) {
-    for (int64_t r = s; r < e; ++r)
-      for (int64_t c = 0; c < cout; ++c) {
-        float v = 0.f;
-        for (int64_t t = 0; t < used; ++t) v += partial[t][r * ldg + c];
-        gw[r * cout + c] = v;
-      }
-  });
+  sum_partials(partial, slot.load(), K * cin, cout, ldg, gw);
 }
 
 template <typename T>
@@ -362,20 +367,16 @@ void weight_grad_impl(const int64_t* in_idx, const int64_t* out_idx, const int64
     }
     at::native::cpublas::brgemm_release(false);
   });
-  const int64_t used = slot.load();
-  const int64_t total = K * cin;
-  at::parallel_for(0, total, 64, [&](int64_t s, int64_t e) {
-    for (int64_t r = s; r < e; ++r) {
-      for (int64_t c = 0; c < cout; ++c) {
-        float v = 0.f;
-        for (int64_t t = 0; t < used; ++t) v += partial[t][r * ldg + c];
-        gw[r * cout + c] = v;
-      }
-    }
-  });
+  sum_partials(partial, slot.load(), K * cin, cout, ldg, gw);
 }
 
 }  // namespace
+
+// Whether a call with bf16 rows of cin channels takes the AMX path (asked, and possible here).
+inline bool amx_path(bool use_amx, const torch::Tensor& src, int64_t cin) {
+  return use_amx && src.scalar_type() == at::kBFloat16 && cin > kDirect && cin % 2 == 0 &&
+         amx_bf16();
+}
 
 // out [rows, cout] in src's dtype; w fp32 [K, cin, cout]; bias fp32 [cout] or empty.
 torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tensor src,
@@ -393,8 +394,7 @@ torch::Tensor gather_gemm(torch::Tensor table, torch::Tensor ident, torch::Tenso
   auto out = torch::empty({rows, cout}, src.options());
   const float* b = bias.numel() ? bias.data_ptr<float>() : nullptr;
   if (rows == 0) return out;
-  if (use_amx && src.scalar_type() == at::kBFloat16 && cin > kDirect && cin % 2 == 0 &&
-      amx_bf16()) {
+  if (amx_path(use_amx, src, cin)) {
     gather_gemm_amx(table.data_ptr<int32_t>(), ident.data_ptr<bool>(),
                     src.data_ptr<at::BFloat16>(), w.data_ptr<float>(), b,
                     out.data_ptr<at::BFloat16>(), rows, K, cin, cout, block, tile);
@@ -421,8 +421,7 @@ torch::Tensor weight_grad(torch::Tensor in_idx, torch::Tensor out_idx, torch::Te
               src.scalar_type() == at::kHalf, "src: fp32, bf16 or fp16");
   const int64_t K = bounds.numel() - 1, cin = src.size(1), cout = grad.size(1);
   auto gw = torch::zeros({K, cin, cout}, src.options().dtype(torch::kFloat32));
-  if (use_amx && src.scalar_type() == at::kBFloat16 && cin > kDirect && cin % 2 == 0 &&
-      amx_bf16()) {
+  if (amx_path(use_amx, src, cin)) {
     weight_grad_amx(in_idx.data_ptr<int64_t>(), out_idx.data_ptr<int64_t>(),
                     bounds.data_ptr<int64_t>(), src.data_ptr<at::BFloat16>(),
                     grad.data_ptr<at::BFloat16>(), gw.data_ptr<float>(), K, cin, cout, chunk);
