@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import torch
 
@@ -19,7 +18,7 @@ from minkunext.sparse import backends, collate
 from minkunext.sparse.backends import cpp
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import DTYPES, machine_line  # noqa: E402
+from _common import DTYPES, machine_line, timeit  # noqa: E402
 from backends import _layer_setup  # noqa: E402
 
 # (name, kind, kernel, stride, tensor stride, cin, cout): MinkUNeXt's k3 shapes, both ways
@@ -27,12 +26,6 @@ SHAPES = [(f"k3 {a}->{b} (ts{ts})", "conv", 3, 1, ts, a, b)
           for ts, a, b in [(2, 32, 128), (2, 128, 32), (4, 64, 256), (4, 256, 64),
                            (2, 128, 512), (2, 512, 128), (4, 192, 768), (4, 768, 192),
                            (8, 192, 768), (8, 768, 192), (16, 256, 1024), (16, 1024, 256)]]
-
-
-def _once(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def op_times(x, spec, dtype: torch.dtype, repeat: int) -> dict:
@@ -51,7 +44,7 @@ def op_times(x, spec, dtype: torch.dtype, repeat: int) -> dict:
     for r in range(repeat + 1):  # the first round warms up
         for name, b in (("torch", ref), ("cpp", kernel)):
             for op, fn in ops.items():
-                t = _once(lambda: fn(b))
+                t = timeit(lambda: fn(b), repeat=1, warmup=0)
                 if r:
                     best[name, op] = min(best[name, op], t)
     return {k: v * 1e3 for k, v in best.items()}

@@ -9,22 +9,15 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import torch
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import machine_line  # noqa: E402
+from _common import machine_line, timeit  # noqa: E402
 
 # (rows, reduction, columns): the reference shape of benchmarks/network.py, MinkUNeXt's widest
 # expanding k3 GEMM, a large square-ish product
 SHAPES = [(16384, 256, 256), (16384, 192, 768), (4096, 1024, 1024)]
-
-
-def _seconds(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
 
 
 def ways(a: torch.Tensor, w: torch.Tensor) -> dict:
@@ -44,7 +37,7 @@ def rates(m: int, k: int, n: int, repeat: int) -> dict:
     best = {name: float("inf") for name in ways_}
     for r in range(repeat + 1):  # the first round warms up
         for name, fn in ways_.items():
-            t = _seconds(fn)
+            t = timeit(fn, repeat=1, warmup=0)
             if r:
                 best[name] = min(best[name], t)
     return {name: m * k * n / t / 1e9 for name, t in best.items()}

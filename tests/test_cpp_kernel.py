@@ -104,7 +104,6 @@ def test_fp32_layer_without_blas_equals_float64_reference(case, fuse_all, monkey
     _check(case, torch.float32, fuse_all, 1e-5)
 
 
-
 _NEEDS_AMX = pytest.mark.skipif(not cpp.amx_bf16(), reason="no bf16 matrix units (AMX) on this CPU")
 
 
