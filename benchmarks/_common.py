@@ -148,27 +148,38 @@ def open_town(town, preset: str, seed: int):
     return town, area or town_or_reuse(town, preset, seed, workers=None)
 
 
-def open_protocol(town, preset: str, seed: int, protocol=None):
-    """``open_town``, then (town, training set, evaluation area) of a sensor ``protocol`` (None:
-    the town's own training set and test runs)."""
+def open_protocol(town, preset: str, seed: int, protocol=None, holdout=None):
+    """``open_town``, then (town, training set, evaluation area, validation areas) of a sensor
+    ``protocol`` (None: the town's own training set and test runs); with a ``holdout`` fraction
+    the training set leaves out a validation split of its own runs (the one validation area)."""
+    from minkunext.data.pnv.holdout import holdout_split
+    from minkunext.data.pnv.sensors import protocol_sensors
     from minkunext.data.pnv.tuples import area_training_tuples, sensor_protocol
     town, area = open_town(town, preset, seed)
+    base = area
     if protocol:
         ts, area = sensor_protocol(town, area, protocol)
     else:
         ts = area_training_tuples(town, area)
-    return town, ts, area
+    if not holdout:
+        return town, ts, area, []
+    sensor = protocol_sensors(protocol)[0] if protocol else None
+    whole = len(ts)
+    ts, val = holdout_split(town, base, holdout, sensor=sensor)
+    print(f"validation ({val.name}): {len(val.test_centres)} rectangle(s) holding "
+          f"{whole - len(ts)} of the {whole} training submaps, left out of training")
+    return town, ts, area, [(town, val)]
 
 
-def train_and_evaluate(cfg, ts, town, area, run_dir):
-    """Train (or continue) ``cfg`` in ``run_dir`` and evaluate it on ``area``: (training summary,
-    evaluation) or (summary, None) when training stopped before it completed (said in one line:
-    run again to continue)."""
+def train_and_evaluate(cfg, ts, town, area, run_dir, val_areas=()):
+    """Train (or continue) ``cfg`` in ``run_dir`` validating on ``val_areas`` and evaluate it
+    on ``area``: (training summary, evaluation) or (summary, None) when training stopped before
+    it completed (said in one line: run again to continue)."""
     from minkunext.evaluation.benchmark import evaluate_area
     from minkunext.models import load_pretrained
     from minkunext.training.trainer import Trainer
     resume = (run_dir / "last.pth").is_file()
-    summary = Trainer(cfg, ts, town, run_dir, val_areas=[]).fit(resume=resume)
+    summary = Trainer(cfg, ts, town, run_dir, val_areas=list(val_areas)).fit(resume=resume)
     if summary["status"] != "completed":
         print(f"{run_dir.name}: training {summary['status']} at epoch {summary['epochs']}; run "
               "again to continue")
@@ -185,4 +196,7 @@ def town_parser(doc: str):
     ap.add_argument("--preset", default="bench")
     ap.add_argument("--seed", type=int, default=0, help="town seed (when generated)")
     ap.add_argument("--protocol", help="sensor protocol (same-sensor, cross-sensor, ...)")
+    ap.add_argument("--holdout", type=float, metavar="FRACTION",
+                    help="hold this fraction of the training submaps out as a validation split "
+                    "(validation every val_every epochs; the plateau_* keys read it)")
     return ap

@@ -185,7 +185,8 @@ def main() -> None:
                 create_model(PREFIX + step, **scaled_options(step, 0.1, None, None, block_options))
             except (TypeError, ValueError) as e:
                 ap.error(f"--block-option {args.block_option}: variant {step}: {e}")
-    town, ts, area = open_protocol(args.town, args.preset, args.seed, args.protocol)
+    town, ts, area, val = open_protocol(args.town, args.preset, args.seed, args.protocol,
+                                         args.holdout)
     out = town / (args.name or ("ablation" + (f"-{args.protocol}" if args.protocol else "")))
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(args.config, ["val_every=0", "time_budget_s=null", f"epochs={args.epochs}"]
@@ -214,7 +215,7 @@ def main() -> None:
             continue
         run_dir = out / f"train-{step}"
         t0 = time.perf_counter()
-        summary, r = train_and_evaluate(cfg, ts, town, area, run_dir)
+        summary, r = train_and_evaluate(cfg, ts, town, area, run_dir, val)
         if r is None:
             return
         methods[label] = {k: r[k] for k in ("ar@1", "ar@1%", "recall_at_n", "hits")}

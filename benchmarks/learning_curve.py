@@ -76,7 +76,8 @@ def main() -> None:
     from minkunext.evaluation.report import write_methods
     from minkunext.training.config import config_to_dict, load_config
 
-    town, ts, area = open_protocol(args.town, args.preset, args.seed, args.protocol)
+    town, ts, area, val = open_protocol(args.town, args.preset, args.seed, args.protocol,
+                                         args.holdout)
     all_submaps = len(ts)
     if args.train_submaps is not None:
         if args.train_submaps > len(ts):
@@ -107,7 +108,7 @@ def main() -> None:
             own.model_options if options is None else options))
     budgets = sorted(set(args.epochs))
     extra = {"training_submaps": len(ts), "of_training_submaps": all_submaps,
-             "machine": machine_line(), "budgets": budgets,
+             "machine": machine_line(), "budgets": budgets, "holdout": args.holdout,
              "configs": {n: config_to_dict(dataclasses.replace(c, epochs=budgets[-1]))
                          for n, c in configs.items()}}
     for budget in budgets:  # every model at a budget before the next budget
@@ -117,7 +118,7 @@ def main() -> None:
             cfg = dataclasses.replace(configs[name], epochs=budget)
             run_dir = out / f"train-{name}"
             t0 = time.perf_counter()
-            summary, r = train_and_evaluate(cfg, ts, town, area, run_dir)
+            summary, r = train_and_evaluate(cfg, ts, town, area, run_dir, val)
             if r is None:
                 return
             label = _label(name, budget)
@@ -127,7 +128,9 @@ def main() -> None:
             points.append({"model": name, "epochs": budget, "training_s": summary["elapsed_s"],
                            "this_call_s": time.perf_counter() - t0, "ar@1": got["ar@1"],
                            "ar@1_ci": got["ar@1_ci"], "ar@1%": got["ar@1%"],
-                           "ar@1%_ci": got["ar@1%_ci"]})
+                           "ar@1%_ci": got["ar@1%_ci"],
+                           "lr_drops_after": [h["epoch"] for h in summary["history"]
+                                              if "lr_drop_to" in h]})
             atomic_write_bytes(state_file, json.dumps(points, indent=1).encode())
             _plot(points, out / "curve.png")
             print(f"{label}: AR@1 {got['ar@1']:.1f} [{got['ar@1_ci'][0]:.1f}, "

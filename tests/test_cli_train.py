@@ -49,3 +49,34 @@ def test_train_bad_input_is_one_line(toy_root, capsys):
     assert main(["train", "--config", "tiny", "--root", str(toy_root / "missing"), "--areas",
                  area, "--out", str(toy_root / "y")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_train_validates_on_a_held_out_split(toy_root, capsys):
+    area = str(toy_root / "toytrain" / "area.json")
+    out = toy_root / "held"
+    assert main(["train", "--config", "tiny", "--root", str(toy_root), "--areas", area,
+                 "--holdout", "0.2", "--set", *SMALL, "epochs=2", "val_every=1",
+                 "plateau_patience=1", "--out", str(out)]) == 0
+    hist = json.loads((out / "history.json").read_text())
+    assert [sorted(h["validation"]) for h in hist] == [["toytrain-holdout"]] * 2
+    from minkunext.models import load_pretrained
+    assert "holdout 0.2" in load_pretrained(out / "model.pth").contract.protocol
+    # trained on the split's training part, fewer submaps than the whole training part
+    from minkunext.data.pnv.areas import load_area
+    from minkunext.data.pnv.holdout import holdout_split
+    from minkunext.data.pnv.tuples import area_training_tuples
+    a = load_area(area)
+    n = len(holdout_split(toy_root, a, 0.2)[0])
+    assert n < len(area_training_tuples(toy_root, a))
+    assert f"training minkunext on {n} submaps" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, want", [
+    (["--no-val"], "--holdout: its split is for validation"),
+    (["--tuples", "x.npz"], "--holdout: holds a validation split out of the training parts"),
+])
+def test_holdout_bad_combinations_are_one_line(toy_root, capsys, extra, want):
+    area = str(toy_root / "toytrain" / "area.json")
+    assert main(["train", "--config", "tiny", "--root", str(toy_root), "--areas", area,
+                 "--holdout", "0.2", *extra, "--out", str(toy_root / "z")]) == 2
+    assert want in capsys.readouterr().err

@@ -258,7 +258,7 @@ def test_config_keys_cover_every_field_once_with_its_default():
         assert k.default == getattr(owner, attr), k
         assert k.help and "\n" not in k.help and len(k.help) < 130, k
         assert k.type in ("int", "float", "bool", "str", "mapping", "list of int",
-                          "list of float", "float or null", "str or null"), k
+                          "list of float", "float or null", "int or null", "str or null"), k
 
 
 def _bounds(constraint: str):

@@ -12,10 +12,23 @@ def training_data(args: argparse.Namespace):
     from ..data.pnv.tuples import TrainingSet, area_training_tuples, concat_training_sets
     if args.sensor and (args.tuples or not args.areas):
         raise ValueError("--sensor: selects the runs of --areas (not of --tuples or --protocol)")
+    holdout = getattr(args, "holdout", None)
+    if holdout is not None and (args.tuples or not args.areas):
+        raise ValueError("--holdout: holds a validation split out of the training parts of "
+                         "--areas (not of --tuples or --protocol)")
     if args.tuples:
         ts = (TrainingSet.load(args.tuples) if args.tuples.endswith(".npz")
               else import_training_pickle(args.tuples))
         names = args.areas or []
+    elif args.areas and holdout is not None:
+        from ..data.pnv.holdout import holdout_split
+        splits = [holdout_split(args.root, get_area(a), holdout, sensor=args.sensor)
+                  for a in args.areas]
+        ts = concat_training_sets([t for t, _ in splits])
+        if args.no_val:
+            raise ValueError("--holdout: its split is for validation; drop --no-val")
+        return ts, [(args.root, v) for _, v in splits] + [
+            (args.root, get_area(a)) for a in (args.val_areas or [])]
     elif args.areas:
         areas = [get_area(a) for a in args.areas]
         ts = concat_training_sets([area_training_tuples(args.root, a, sensor=args.sensor)
@@ -38,7 +51,8 @@ def training_protocol(args: argparse.Namespace) -> str:
         return f"tuples {Path(args.tuples).name}"
     if args.areas:
         names = [Path(a).parent.name if a.endswith(".json") else a for a in args.areas]
-        return "areas " + ",".join(names) + (f" ({args.sensor})" if args.sensor else "")
+        return "areas " + ",".join(names) + (f" ({args.sensor})" if args.sensor else "") + (
+            f", holdout {args.holdout:g}" if getattr(args, "holdout", None) else "")
     return args.protocol
 
 
@@ -120,6 +134,10 @@ def register(sub) -> None:
     p.add_argument("--val-areas", nargs="+", help="validate on these areas (default: the "
                    "training areas that have test sets)")
     p.add_argument("--no-val", action="store_true", help="no validation")
+    p.add_argument("--holdout", type=float, metavar="FRACTION",
+                   help="with --areas: hold rectangles with this fraction of each area's training "
+                   "submaps out of training and validate on them instead of the test runs (with "
+                   "--val-areas: on those too); the plateau_* keys read this validation")
     _args.sensor_arg(p, "with --areas: train on the runs of this sensor only (validation on "
                      "its test runs)")
     _args.overrides_arg(p, "override config keys, e.g. lr=0.002 augmentation.erase_p=0.2")

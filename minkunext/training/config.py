@@ -116,7 +116,14 @@ class TrainConfig:
                           AfterValidator(_increasing)] = _key(
         (250, 350), "MultiStepLR epochs at which the learning rate is multiplied by gamma",
         rule="each >= 1, increasing")
-    gamma: Float = _key(0.1, "MultiStepLR factor at each milestone", gt=0, le=1)
+    gamma: Float = _key(0.1, "MultiStepLR factor at each milestone (and at a plateau drop)",
+                        gt=0, le=1)
+    plateau_patience: Optional[Annotated[Int, Field(ge=1)]] = _key(
+        None, "validations without a rise of plateau_min_delta in AR@1 after which the rate "
+        "is multiplied by gamma (null: never)")
+    plateau_min_delta: Float = _key(0.5, "rise of the validation AR@1 (points) that counts as "
+                                    "progress for plateau_patience", ge=0)
+    plateau_drops: Int = _key(1, "the most learning-rate drops on a plateau", ge=1)
     tau: Float = _key(0.01, "temperature of the Truncated Smooth-AP sigmoid", gt=0)
     positives_per_query: Int = _key(4, "positives per query in Truncated Smooth-AP", ge=1)
     quantization_size: Float = _key(0.01, "cell size in the normalised cloud's units "

@@ -28,6 +28,7 @@ from .distributed import DistContext, local_device
 from .logger import ScalarLog
 from .losses import TruncatedSmoothAP
 from .multistage import multistaged_step, split
+from .plateau import PlateauDrop
 from .sampler import PairBatchSampler, batch_masks
 
 log = logging.getLogger(__name__)
@@ -80,6 +81,7 @@ class Trainer:
                                           weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
             self.optimizer, milestones=list(cfg.milestones), gamma=cfg.gamma)
+        self.plateau = _plateau_of(cfg, self.val_areas)
         self.scaler = torch.amp.GradScaler("cuda") if self.amp == "fp16" else None
         self.sampler = PairBatchSampler(training_set, cfg.batch_size, seed=cfg.seed,
                                         rank=self.dist.rank, world_size=self.dist.world_size)
@@ -103,7 +105,8 @@ class Trainer:
                 "elapsed_s": self.elapsed, "history": self.history,
                 "skipped_batches": self.skipped_batches, "torch_rng": torch.get_rng_state(),
                 "epoch_partial": self._partial, "contract": self.contract.to_dict(),
-                "num_training_submaps": len(self.ts)}
+                "num_training_submaps": len(self.ts),
+                "plateau": self.plateau.state_dict() if self.plateau else None}
 
     def save_state(self, path: Optional[Path] = None) -> Path:
         path = path or self.out / "last.pth"
@@ -153,6 +156,8 @@ class Trainer:
         sched["milestones"] = Counter(sched["milestones"])
         self.scheduler.load_state_dict(sched)
         self.scheduler.milestones = Counter(self.cfg.milestones)  # the same past, checked above
+        if self.plateau is not None and st.get("plateau"):
+            self.plateau.load_state_dict(st["plateau"])
         if self.scaler is not None and st.get("scaler"):
             self.scaler.load_state_dict(st["scaler"])
         self.epoch, self.batch, self.step = st["epoch"], st["batch"], st["step"]
@@ -336,6 +341,8 @@ class Trainer:
                 if self.dist.is_main:
                     record["validation"] = self.validate()
                 self.dist.barrier()
+            if self.plateau is not None and due:
+                self._plateau_step(record)
             self._tick()
             self.history.append(record)
             if scalars is not None:
@@ -361,6 +368,21 @@ class Trainer:
                 break
         self._finish()
         return status
+
+    def _plateau_step(self, record: Dict) -> None:
+        """Drop the learning rate after this validation when the plateau rule says so (the
+        main process decides; every process applies it)."""
+        drop = False
+        if self.dist.is_main:
+            ars = [v["ar@1"] for v in record["validation"].values()]
+            drop = self.plateau.update(float(np.mean(ars)))
+        (drop,) = self.dist.any_flags(drop)
+        if drop:
+            for g in self.optimizer.param_groups:
+                g["lr"] *= self.cfg.gamma
+            record["lr_drop_to"] = self.optimizer.param_groups[0]["lr"]
+            log.warning("validation AR@1 on a plateau after epoch %d: learning rate now %g",
+                        self.epoch, record["lr_drop_to"])
 
     def _finish(self) -> None:
         cfg = self.cfg
@@ -394,6 +416,18 @@ def resume_config(out_dir, config: Optional[str] = None,
                          f"{path}" + (f" (and {len(bad) - 1} more key(s))" if len(bad) > 1 else "")
                          + "; resume with --out alone, or start a new --out")
     return given
+
+
+def _plateau_of(cfg: TrainConfig, val_areas: Sequence) -> Optional[PlateauDrop]:
+    """The plateau rule of ``cfg`` (None without plateau_patience); refused without the
+    validations it reads."""
+    if cfg.plateau_patience is None:
+        return None
+    if not val_areas or cfg.val_every < 1:
+        raise ValueError("plateau_patience: the learning-rate drop on a plateau reads the "
+                         "validation AR@1; give validation areas and val_every >= 1 "
+                         f"(val_every={cfg.val_every}, {len(val_areas)} validation area(s))")
+    return PlateauDrop(cfg.plateau_patience, cfg.plateau_min_delta, cfg.plateau_drops)
 
 
 def _new_partial() -> Dict:

@@ -47,12 +47,16 @@ class Area:
     non_negative_radius: float = 50.0
     drop_last_train_run: bool = False  # the released Oxford generator skips the last run
     points_per_submap: int = 4096
+    database_margin: Optional[float] = None  # database: submaps within this of a test rectangle
     extra: Dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         """Distances finite and > 0, test centres finite, the submap size a positive integer."""
-        for name in ("test_half_size", "eval_radius", "positive_radius", "non_negative_radius"):
+        for name in ("test_half_size", "eval_radius", "positive_radius", "non_negative_radius",
+                     "database_margin"):
             v = getattr(self, name)
+            if name == "database_margin" and v is None:
+                continue
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) \
                     or v <= 0:
                 raise ValueError(f"{name}: expected a finite number of metres > 0, got {v!r}")

@@ -1,6 +1,7 @@
 """Evaluation sets (database and queries per test run) in the published pickles' structure."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Dict, List, Tuple, Union
 
@@ -18,7 +19,9 @@ def build_evaluation_sets(benchmark_root: PathLike, area: Union[str, Area],
                           check_files: bool = True) -> Tuple[EvalSets, EvalSets]:
     """(database_sets, query_sets) of an area: lists over test runs of dicts index ->
     {'query': relative path, 'northing', 'easting'} (queries also: other run index -> database
-    indices within the area's eval radius). Reads only the location CSVs."""
+    indices within the area's eval radius). With the area's ``database_margin`` a run's database
+    holds only its submaps within that margin of a test rectangle. Reads only the location
+    CSVs."""
     area = get_area(area)
     root = Path(benchmark_root)
     runs = list_runs(root, area, area.test_runs)
@@ -30,19 +33,25 @@ def build_evaluation_sets(benchmark_root: PathLike, area: Union[str, Area],
         db, qs = {}, {}
         is_query = np.ones(len(loc), bool) if area.all_queries else in_test_region(
             area, loc.northing, loc.easting)
-        for i, t in enumerate(loc.timestamps):
+        rows = np.arange(len(loc))
+        if area.database_margin is not None:  # only submaps near the test rectangles
+            near = replace(area, test_half_size=area.test_half_size + area.database_margin)
+            rows = rows[in_test_region(near, loc.northing, loc.easting) | is_query]
+        xy = loc.xy[rows]
+        for i, r in enumerate(rows):
+            t = loc.timestamps[r]
             rel = submap_path(area, run, area.test_dir, t)
             if check_files and not (root / rel).is_file():
                 raise FileNotFoundError(f"{root / rel}: submap listed in "
                                         f"{root / area.folder / run / area.test_csv} not found")
-            entry = {"query": rel, "northing": float(loc.northing[i]),
-                     "easting": float(loc.easting[i])}
+            entry = {"query": rel, "northing": float(loc.northing[r]),
+                     "easting": float(loc.easting[r])}
             db[i] = entry
-            if is_query[i]:
+            if is_query[r]:
                 qs[len(qs)] = dict(entry)
         databases.append(db)
         queries.append(qs)
-        positions.append(loc.xy)
+        positions.append(xy)
     trees = [cKDTree(p) if len(p) else None for p in positions]
     for j, qs in enumerate(queries):
         if not qs:
