@@ -46,9 +46,8 @@ def holdout_centres(root: PathLike, area: Union[str, Area], fraction: float,
     if len(xy) == 0:
         raise ValueError(f"area {area.name!r}: no training submaps outside its test rectangles")
     h = area.test_half_size
-    inside = [np.nonzero((np.abs(xy[:, 0] - c[0]) < h) & (np.abs(xy[:, 1] - c[1]) < h))[0]
-              for c in xy]
-    counts = np.array([len(i) for i in inside])
+    counts = np.array([np.count_nonzero((np.abs(xy[:, 0] - c[0]) < h) &
+                                        (np.abs(xy[:, 1] - c[1]) < h)) for c in xy])
     free = np.ones(len(xy), bool)  # centres whose rectangle overlaps none taken
     for t in area.test_centres:
         free &= ~((np.abs(xy[:, 0] - t[0]) < 2 * h) & (np.abs(xy[:, 1] - t[1]) < 2 * h))
