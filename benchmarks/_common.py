@@ -148,7 +148,8 @@ def open_town(town, preset: str, seed: int):
     return town, area or town_or_reuse(town, preset, seed, workers=None)
 
 
-def open_protocol(town, preset: str, seed: int, protocol=None, holdout=None):
+def open_protocol(town, preset: str, seed: int, protocol=None, holdout=None,
+                  holdout_database: str = "near"):
     """``open_town``, then (town, training set, evaluation area, validation areas) of a sensor
     ``protocol`` (None: the town's own training set and test runs); with a ``holdout`` fraction
     the training set leaves out a validation split of its own runs (the one validation area)."""
@@ -165,7 +166,7 @@ def open_protocol(town, preset: str, seed: int, protocol=None, holdout=None):
         return town, ts, area, []
     sensor = protocol_sensors(protocol)[0] if protocol else None
     whole = len(ts)
-    ts, val = holdout_split(town, base, holdout, sensor=sensor)
+    ts, val = holdout_split(town, base, holdout, sensor=sensor, database=holdout_database)
     print(f"validation ({val.name}): {len(val.test_centres)} rectangle(s) holding "
           f"{whole - len(ts)} of the {whole} training submaps, left out of training")
     return town, ts, area, [(town, val)]
@@ -199,4 +200,7 @@ def town_parser(doc: str):
     ap.add_argument("--holdout", type=float, metavar="FRACTION",
                     help="hold this fraction of the training submaps out as a validation split "
                     "(validation every val_every epochs; the plateau_* keys read it)")
+    ap.add_argument("--holdout-database", choices=["near", "all"], default="near",
+                    help="the validation database: the training submaps near the held-out "
+                    "rectangles, or all of them (harder, slower)")
     return ap

@@ -186,7 +186,7 @@ def main() -> None:
             except (TypeError, ValueError) as e:
                 ap.error(f"--block-option {args.block_option}: variant {step}: {e}")
     town, ts, area, val = open_protocol(args.town, args.preset, args.seed, args.protocol,
-                                         args.holdout)
+                                         args.holdout, args.holdout_database)
     out = town / (args.name or ("ablation" + (f"-{args.protocol}" if args.protocol else "")))
     out.mkdir(parents=True, exist_ok=True)
     base = load_config(args.config, ["val_every=0", "time_budget_s=null", f"epochs={args.epochs}"]

@@ -77,7 +77,7 @@ def main() -> None:
     from minkunext.training.config import config_to_dict, load_config
 
     town, ts, area, val = open_protocol(args.town, args.preset, args.seed, args.protocol,
-                                         args.holdout)
+                                         args.holdout, args.holdout_database)
     all_submaps = len(ts)
     if args.train_submaps is not None:
         if args.train_submaps > len(ts):
@@ -109,6 +109,7 @@ def main() -> None:
     budgets = sorted(set(args.epochs))
     extra = {"training_submaps": len(ts), "of_training_submaps": all_submaps,
              "machine": machine_line(), "budgets": budgets, "holdout": args.holdout,
+             "holdout_database": args.holdout_database,
              "configs": {n: config_to_dict(dataclasses.replace(c, epochs=budgets[-1]))
                          for n, c in configs.items()}}
     for budget in budgets:  # every model at a budget before the next budget

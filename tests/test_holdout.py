@@ -83,6 +83,10 @@ def test_validation_database_is_the_submaps_near_the_rectangles(tmp_path):
     db, qs = build_evaluation_sets(tmp_path, val, check_files=False)
     everything, _ = build_evaluation_sets(tmp_path, replace(val, database_margin=None),
                                           check_files=False)
+    _, harder = holdout_split(tmp_path, area, 0.1, database="all")
+    assert build_evaluation_sets(tmp_path, harder, check_files=False)[0] == everything
+    with pytest.raises(ValueError, match="holdout database"):
+        holdout_split(tmp_path, area, 0.1, database="far")
     reach = H + area.eval_radius
     for run_db, run_all in zip(db, everything):
         xy_all = np.array([[e["northing"], e["easting"]] for e in run_all.values()])

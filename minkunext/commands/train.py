@@ -22,8 +22,8 @@ def training_data(args: argparse.Namespace):
         names = args.areas or []
     elif args.areas and holdout is not None:
         from ..data.pnv.holdout import holdout_split
-        splits = [holdout_split(args.root, get_area(a), holdout, sensor=args.sensor)
-                  for a in args.areas]
+        splits = [holdout_split(args.root, get_area(a), holdout, sensor=args.sensor,
+                                database=args.holdout_database) for a in args.areas]
         ts = concat_training_sets([t for t, _ in splits])
         if args.no_val:
             raise ValueError("--holdout: its split is for validation; drop --no-val")
@@ -138,6 +138,10 @@ def register(sub) -> None:
                    help="with --areas: hold rectangles with this fraction of each area's training "
                    "submaps out of training and validate on them instead of the test runs (with "
                    "--val-areas: on those too); the plateau_* keys read this validation")
+    p.add_argument("--holdout-database", choices=["near", "all"], default="near",
+                   help="with --holdout: validate against the training submaps near the held-out "
+                   "rectangles (default) or all of them (harder: the test database spans the "
+                   "whole area; slower)")
     _args.sensor_arg(p, "with --areas: train on the runs of this sensor only (validation on "
                      "its test runs)")
     _args.overrides_arg(p, "override config keys, e.g. lr=0.002 augmentation.erase_p=0.2")

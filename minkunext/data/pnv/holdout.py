@@ -65,12 +65,19 @@ def holdout_centres(root: PathLike, area: Union[str, Area], fraction: float,
     return tuple(kept)
 
 
+DATABASES = ("near", "all")
+
+
 def holdout_split(root: PathLike, area: Union[str, Area], fraction: float = 0.1,
-                  sensor: Optional[str] = None) -> Tuple[TrainingSet, Area]:
+                  sensor: Optional[str] = None, database: str = "near"
+                  ) -> Tuple[TrainingSet, Area]:
     """(training tuples without the held-out rectangles, the validation area ``<area>-holdout``:
     the training submaps of those rectangles on the training runs of ``sensor`` (or of every
-    sensor) as queries, against the training submaps within the eval radius of the
-    rectangles)."""
+    sensor) as queries, against the training submaps of the other runs within the eval radius
+    of the rectangles (``database="near"``) or all of them (``"all"``: harder, as the test
+    database spans the whole area, and slower))."""
+    if database not in DATABASES:
+        raise ValueError(f"holdout database: expected one of {DATABASES}, got {database!r}")
     area = get_area(area)
     centres = holdout_centres(root, area, fraction, sensor)
     ts = area_training_tuples(root, replace(area, test_centres=area.test_centres + centres),
@@ -81,8 +88,9 @@ def holdout_split(root: PathLike, area: Union[str, Area], fraction: float = 0.1,
                          f"{len(runs)}")
     val = replace(area, name=f"{area.name}-holdout", test_runs=tuple(runs),
                   test_dir=area.train_dir, test_csv=area.train_csv, test_centres=centres,
-                  all_queries=False, database_margin=area.eval_radius)
+                  all_queries=False,
+                  database_margin=area.eval_radius if database == "near" else None)
     return ts, val
 
 
-__all__ = ["holdout_centres", "holdout_split"]
+__all__ = ["DATABASES", "holdout_centres", "holdout_split"]
