@@ -200,7 +200,8 @@ def town_parser(doc: str):
     ap.add_argument("--holdout", type=float, metavar="FRACTION",
                     help="hold this fraction of the training submaps out as a validation split "
                     "(validation every val_every epochs; the plateau_* keys read it)")
-    ap.add_argument("--holdout-database", choices=["near", "all"], default="near",
+    from minkunext.choices import HOLDOUT_DATABASES
+    ap.add_argument("--holdout-database", choices=HOLDOUT_DATABASES, default="near",
                     help="the validation database: the training submaps near the held-out "
                     "rectangles, or all of them (harder, slower)")
     return ap

@@ -9,3 +9,5 @@ from typing import Tuple
 PRECISIONS: Tuple[str, ...] = ("fp32", "bf16", "auto")
 # training presets: the keys of minkunext.training.config.PRESETS (tests/test_cli_help.py)
 TRAIN_PRESETS: Tuple[str, ...] = ("baseline", "refined", "demo", "tiny")
+# validation databases of a held-out split (minkunext.data.pnv.holdout uses this list)
+HOLDOUT_DATABASES: Tuple[str, ...] = ("near", "all")

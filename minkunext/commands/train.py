@@ -118,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     from ..data.pnv.protocols import PROTOCOLS
-    from ..choices import TRAIN_PRESETS
+    from ..choices import HOLDOUT_DATABASES, TRAIN_PRESETS
     p = sub.add_parser("train", help="train a model (Truncated Smooth-AP, multistaged backprop)")
     p.add_argument("--list-keys", action=_ListKeys,
                    help="print every config key with its type, default and range, and exit")
@@ -138,7 +138,7 @@ def register(sub) -> None:
                    help="with --areas: hold rectangles with this fraction of each area's training "
                    "submaps out of training and validate on them instead of the test runs (with "
                    "--val-areas: on those too); the plateau_* keys read this validation")
-    p.add_argument("--holdout-database", choices=["near", "all"], default="near",
+    p.add_argument("--holdout-database", choices=HOLDOUT_DATABASES, default="near",
                    help="with --holdout: validate against the training submaps near the held-out "
                    "rectangles (default) or all of them (harder: the test database spans the "
                    "whole area; slower)")

@@ -6,28 +6,16 @@ places are never trained on."""
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 from typing import Optional, Tuple, Union
 
 import numpy as np
 
+from ...choices import HOLDOUT_DATABASES
 from .areas import Area, get_area
-from .layout import PathLike, in_test_region, list_runs, read_locations
-from .sensors import select_runs
-from .tuples import TrainingSet, area_training_tuples
+from .layout import PathLike
+from .tuples import TrainingSet, area_training_tuples, training_runs
 
 Centres = Tuple[Tuple[float, float], ...]
-
-
-def _training_positions(root: Path, area: Area, sensor: Optional[str]):
-    """(runs, (n, 2) northing / easting of their training submaps outside the test rectangles)."""
-    runs = list_runs(root, area)
-    if area.drop_last_train_run and runs:
-        runs = runs[:-1]
-    runs = select_runs(area, runs, sensor)
-    xy = [read_locations(root / area.folder / r / area.train_csv).xy for r in runs]
-    xy = np.concatenate(xy) if xy else np.zeros((0, 2))
-    return runs, xy[~in_test_region(area, xy[:, 0], xy[:, 1])]
 
 
 def holdout_centres(root: PathLike, area: Union[str, Area], fraction: float,
@@ -42,7 +30,7 @@ def holdout_centres(root: PathLike, area: Union[str, Area], fraction: float,
                          "out of")
     if not 0 < fraction < 1:
         raise ValueError(f"holdout fraction: expected a number in (0, 1), got {fraction!r}")
-    _, xy = _training_positions(Path(root), area, sensor)
+    xy = np.asarray(area_training_tuples(root, area, sensor=sensor).positions).reshape(-1, 2)
     if len(xy) == 0:
         raise ValueError(f"area {area.name!r}: no training submaps outside its test rectangles")
     h = area.test_half_size
@@ -65,9 +53,6 @@ def holdout_centres(root: PathLike, area: Union[str, Area], fraction: float,
     return tuple(kept)
 
 
-DATABASES = ("near", "all")
-
-
 def holdout_split(root: PathLike, area: Union[str, Area], fraction: float = 0.1,
                   sensor: Optional[str] = None, database: str = "near"
                   ) -> Tuple[TrainingSet, Area]:
@@ -76,13 +61,14 @@ def holdout_split(root: PathLike, area: Union[str, Area], fraction: float = 0.1,
     sensor) as queries, against the training submaps of the other runs within the eval radius
     of the rectangles (``database="near"``) or all of them (``"all"``: harder, as the test
     database spans the whole area, and slower))."""
-    if database not in DATABASES:
-        raise ValueError(f"holdout database: expected one of {DATABASES}, got {database!r}")
+    if database not in HOLDOUT_DATABASES:
+        raise ValueError(f"holdout database: expected one of {HOLDOUT_DATABASES}, got "
+                         f"{database!r}")
     area = get_area(area)
     centres = holdout_centres(root, area, fraction, sensor)
     ts = area_training_tuples(root, replace(area, test_centres=area.test_centres + centres),
                               sensor=sensor)
-    runs, _ = _training_positions(Path(root), area, sensor)
+    runs = training_runs(root, area, sensor)
     if len(runs) < 2:
         raise ValueError(f"area {area.name!r}: a validation split needs 2 training runs, found "
                          f"{len(runs)}")
@@ -93,4 +79,4 @@ def holdout_split(root: PathLike, area: Union[str, Area], fraction: float = 0.1,
     return ts, val
 
 
-__all__ = ["DATABASES", "holdout_centres", "holdout_split"]
+__all__ = ["holdout_centres", "holdout_split"]

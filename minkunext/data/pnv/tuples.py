@@ -128,10 +128,7 @@ def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius
     if area.train_dir is None:
         raise ValueError(f"area {area.name!r} has no training part")
     root = Path(root)
-    runs = list_runs(root, area)
-    if area.drop_last_train_run and runs:
-        runs = runs[:-1]
-    runs = select_runs(area, runs, sensor)
+    runs = training_runs(root, area, sensor)
     paths, stamps, xy = [], [], []
     for run in runs:
         loc = read_locations(root / area.folder / run / area.train_csv)
@@ -151,6 +148,17 @@ def area_training_tuples(root: PathLike, area: Union[str, Area], positive_radius
     positives = [np.array(sorted(set(p) - {i}), np.int64) for i, p in enumerate(pos)]
     non_negatives = [np.array(sorted(n), np.int64) for n in nn]
     return TrainingSet.from_lists(paths, stamps, xy, positives, non_negatives)
+
+
+def training_runs(root: PathLike, area: Union[str, Area],
+                  sensor: Optional[str] = None) -> List[str]:
+    """The runs an area's training part is built from: every run present (the last one left
+    out where the area says so), only those of ``sensor`` if given."""
+    area = get_area(area)
+    runs = list_runs(Path(root), area)
+    if area.drop_last_train_run and runs:
+        runs = runs[:-1]
+    return select_runs(area, runs, sensor)
 
 
 def build_training_tuples(root: PathLike, protocol: str = "baseline") -> TrainingSet:
@@ -270,4 +278,5 @@ def sensor_protocol(root, area: Union[str, Area], protocol: str):
 
 __all__ = ["TrainingSet", "TrainingTuple", "build_training_tuples", "area_training_tuples",
            "PROTOCOLS", "PROTOCOL_POSITIVE_RADIUS", "sensor_protocol", "export_pointnetvlad_pickle",
-           "export_minkloc_pickle", "import_training_pickle", "concat_training_sets"]
+           "export_minkloc_pickle", "import_training_pickle", "concat_training_sets",
+           "training_runs"]
